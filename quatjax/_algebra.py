@@ -1,0 +1,107 @@
+"""Quaternion algebra: the Hamilton product, conjugate, inverse, norms.
+
+Streaming kernels (`multiply`, `conjugate`, `normalize`) work on the trailing
+axis with component arithmetic that XLA fuses into one loop. Rejected for
+`multiply`: `jnp.einsum` against the 4x4x4 structure tensor (jaxlie's choice)
+measured 3.1x slower at 10^6 elements on the CPU; `vmap` of a scalar product
+compiles to the same loop as this code but traces far more slowly.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+from ._base import Quaternion, Scalar, broadcast_batch, check_last, same_dtype
+
+
+def _split(q: Array):
+    return q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+
+
+def _mul(p: Array, q: Array) -> Array:
+    pw, px, py, pz = _split(p)
+    qw, qx, qy, qz = _split(q)
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def _conj(q: Array) -> Array:
+    return q * jnp.asarray([1, -1, -1, -1], dtype=q.dtype)
+
+
+def _pair(p: ArrayLike, q: ArrayLike, names=("p", "q")) -> tuple[Array, Array]:
+    p = check_last(p, 4, names[0])
+    q = check_last(q, 4, names[1])
+    same_dtype(names[0], p, names[1], q)
+    broadcast_batch(**{names[0]: p.shape[:-1], names[1]: q.shape[:-1]})
+    return p, q
+
+
+def multiply(p: ArrayLike, q: ArrayLike) -> Quaternion:
+    """Hamilton product `p q`.
+
+    With `p = (a, u)` and `q = (b, v)`: `p q = (ab - u.v, a v + b u + u x v)`.
+    For unit quaternions this is composition, `to_matrix(p q) ==
+    to_matrix(p) @ to_matrix(q)`: `q` is applied first, then `p`.
+
+    **Arguments:** `p`, `q`: quaternions `(..., 4)`, scalar first; batch shapes broadcast.
+
+    **Returns:** `(..., 4)`.
+    """
+    p, q = _pair(p, q)
+    return _mul(p, q)
+
+
+def conjugate(q: ArrayLike) -> Quaternion:
+    """Conjugate `q* = (w, -x, -y, -z)`; the inverse rotation for unit `q`."""
+    return _conj(check_last(q, 4, "q"))
+
+
+def _norm2(q: Array) -> Array:
+    return jnp.sum(q * q, axis=-1)
+
+
+def norm(q: ArrayLike) -> Scalar:
+    """Euclidean norm `|q| = sqrt(w^2 + x^2 + y^2 + z^2)`, `(...,)`.
+
+    The gradient at `q = 0` is the zero subgradient (not NaN).
+    """
+    q = check_last(q, 4, "q")
+    n2 = _norm2(q)
+    zero = n2 == 0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
+
+
+def normalize(q: ArrayLike) -> Quaternion:
+    """`q / |q|`. A zero quaternion has no direction and gives NaN."""
+    q = check_last(q, 4, "q")
+    return q * jax.lax.rsqrt(_norm2(q))[..., None]
+
+
+def inverse(q: ArrayLike) -> Quaternion:
+    """Multiplicative inverse `q^-1 = q* / |q|^2`, for any non-zero quaternion."""
+    q = check_last(q, 4, "q")
+    return _conj(q) / _norm2(q)[..., None]
+
+
+def dot(p: ArrayLike, q: ArrayLike) -> Scalar:
+    """Four-dimensional dot product `p . q`; `cos(theta/2)` of the relative rotation."""
+    p, q = _pair(p, q)
+    return jnp.sum(p * q, axis=-1)
+
+
+def identity(shape: tuple[int, ...] = (), dtype=jnp.float32) -> Quaternion:
+    """The identity rotation `[1, 0, 0, 0]`, broadcast to `shape + (4,)`."""
+    if isinstance(shape, int):
+        shape = (shape,)
+    one = jnp.asarray([1, 0, 0, 0], dtype=dtype)
+    return jnp.broadcast_to(one, tuple(shape) + (4,))

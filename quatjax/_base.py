@@ -1,0 +1,82 @@
+"""Shared types, shape checks and dtype-aware thresholds.
+
+Every public function takes quaternions as arrays of shape `(..., 4)`, scalar
+first: `[w, x, y, z]` = `w + x i + y j + z k`, Hamilton algebra (`ij = k`).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+Quaternion = Float[Array, "*batch 4"]  # (w, x, y, z), Hamilton, scalar first
+Vector = Float[Array, "*batch 3"]
+Matrix = Float[Array, "*batch 3 3"]
+Scalar = Float[Array, "*batch"]
+
+
+def as_float(x: ArrayLike, name: str) -> Array:
+    """`x` as a floating-point JAX array; integers and bools become the default float.
+
+    The dtype of a floating input is kept: nothing silently upcasts or downcasts.
+    """
+    try:
+        x = jnp.asarray(x)
+    except TypeError as err:
+        raise ValueError(f"`{name}` must be an array of numbers, got {type(x).__name__}.") from err
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        if jnp.issubdtype(x.dtype, jnp.complexfloating):
+            raise ValueError(f"`{name}` must be real, got dtype {x.dtype}.")
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def check_last(x: ArrayLike, size: int, name: str) -> Array:
+    """Check that `x` has trailing dimension `size` (a trace-time `ValueError`)."""
+    x = as_float(x, name)
+    if x.ndim == 0 or x.shape[-1] != size:
+        raise ValueError(f"`{name}` must have shape (..., {size}), got shape {tuple(x.shape)}.")
+    return x
+
+
+def check_matrix(m: ArrayLike, name: str) -> Array:
+    m = as_float(m, name)
+    if m.ndim < 2 or m.shape[-2:] != (3, 3):
+        raise ValueError(f"`{name}` must have shape (..., 3, 3), got shape {tuple(m.shape)}.")
+    return m
+
+
+def broadcast_batch(**named: tuple[int, ...]) -> tuple[int, ...]:
+    """Broadcast the batch shapes `named` (name -> shape), naming them on failure."""
+    try:
+        return tuple(np.broadcast_shapes(*named.values()))
+    except ValueError:
+        got = ", ".join(f"`{k}` batch shape {tuple(v)}" for k, v in named.items())
+        raise ValueError(f"Shapes do not broadcast: {got}.") from None
+
+
+def same_dtype(name_a: str, a: Array, name_b: str, b: Array) -> None:
+    if a.dtype != b.dtype:
+        raise ValueError(
+            f"`{name_a}` has dtype {a.dtype} but `{name_b}` has dtype {b.dtype}; "
+            "quatjax never casts silently, convert one of them explicitly."
+        )
+
+
+def series_threshold(dtype) -> float:
+    """Threshold on a *squared* angle below which Taylor series replace closed forms.
+
+    Closed forms like `sin(x)/x` lose relative accuracy `eps/x^2` in their
+    derivative (catastrophic cancellation in `x cos x - sin x`), while a series
+    truncated after the `x^6` term errs by about `x^8/9!`. The threshold balances
+    the two: 1e-3 (float64: derivative error ~2e-13, series error ~3e-18) and
+    5e-2 (float32: ~2e-6 and ~2e-11). Cheaper 2-term series with the thresholds
+    jaxlie uses (1e-10/1e-5 on the angle) give derivatives with relative error
+    1e-6 within 1e-7 of the identity, which is what we set out to avoid.
+    """
+    return 1e-3 if jnp.dtype(dtype) == jnp.float64 else 5e-2
+
+
+def tiny(dtype) -> float:
+    return float(jnp.finfo(dtype).tiny) * 1e3

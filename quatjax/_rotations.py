@@ -1,0 +1,175 @@
+"""Rotations: acting on vectors, canonical signs, sampling, means and alignment."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+from ._algebra import _norm2
+from ._base import Quaternion, Scalar, Vector, as_float, broadcast_batch, check_last, same_dtype
+from ._conversions import davenport, eigvec_tangent, to_matrix
+from ._expmap import _canon_sign
+
+
+def rotate(q: ArrayLike, v: ArrayLike) -> Vector:
+    """Rotate vectors `v` `(..., 3)` by `q`: the vector part of `q (0, v) q^-1`.
+
+    For unit `q` this is `q (0, v) q*`; `to_matrix(q) @ v == rotate(q, v)`.
+    Computed as `v + w t + u x t` with `t = 2 (u x v) / |q|^2` (`q = (w, u)`), 15
+    multiply-adds fewer than two Hamilton products and exact for unnormalised `q`.
+    """
+    q = check_last(q, 4, "q")
+    v = check_last(v, 3, "v")
+    same_dtype("q", q, "v", v)
+    broadcast_batch(q=q.shape[:-1], v=v.shape[:-1])
+    w = q[..., 0:1]
+    u = q[..., 1:]
+    t = jnp.cross(u, v) * (2.0 / _norm2(q))[..., None]
+    return v + w * t + jnp.cross(u, t)
+
+
+def canonicalize(q: ArrayLike) -> Quaternion:
+    """The representative of `{q, -q}` with `w > 0`; for `w == 0`, the first
+    non-zero of `x, y, z` is made positive (so the choice is deterministic)."""
+    q = check_last(q, 4, "q")
+    return q * _canon_sign(q)[..., None]
+
+
+def random(key, shape: tuple[int, ...] = (), dtype=jnp.float32) -> Quaternion:
+    """Rotations uniformly distributed on SO(3) (Haar measure), `shape + (4,)`.
+
+    A standard normal 4-vector is isotropic, so its direction is uniform on
+    S^3, which double-covers SO(3) uniformly (Shoemake, Graphics Gems III, 1992).
+    """
+    if isinstance(shape, int):
+        shape = (shape,)
+    g = jax.random.normal(key, tuple(shape) + (4,), dtype=dtype)
+    return g * jax.lax.rsqrt(_norm2(g))[..., None]
+
+
+def from_two_vectors(u: ArrayLike, v: ArrayLike) -> Quaternion:
+    """The minimal rotation (about `u x v`) taking the direction of `u` to that of `v`.
+
+    `q = normalize(|u||v| + u.v, u x v)` (the half-way quaternion). For
+    opposite vectors the axis is any perpendicular one: we use `u x e`, with `e`
+    the coordinate axis least aligned with `u`.
+    """
+    u = check_last(u, 3, "u")
+    v = check_last(v, 3, "v")
+    same_dtype("u", u, "v", v)
+    batch = broadcast_batch(u=u.shape[:-1], v=v.shape[:-1])
+    u = jnp.broadcast_to(u, batch + (3,))
+    v = jnp.broadcast_to(v, batch + (3,))
+    nu = jnp.sqrt(jnp.sum(u * u, axis=-1))
+    nv = jnp.sqrt(jnp.sum(v * v, axis=-1))
+    w = nu * nv + jnp.sum(u * v, axis=-1)
+    axis = jnp.cross(u, v)
+    q = jnp.concatenate([w[..., None], axis], axis=-1)
+    # Opposite (or nearly: relative size below eps) vectors: a 180-degree turn.
+    eps = jnp.finfo(u.dtype).eps
+    opposite = w <= 10 * eps * nu * nv
+    e = jnp.eye(3, dtype=u.dtype)[jnp.argmin(jnp.abs(u), axis=-1)]
+    perp = jnp.cross(u, e)
+    q_opp = jnp.concatenate([jnp.zeros_like(w)[..., None], perp], axis=-1)
+    q = jnp.where(opposite[..., None], q_opp, q)
+    return q * jax.lax.rsqrt(_norm2(q))[..., None]
+
+
+@jax.custom_jvp
+def _top_eigvec(k: Array) -> Array:
+    """Unit eigenvector of the largest eigenvalue of the symmetric 4x4 `k`, `w >= 0`.
+
+    Custom JVP: `dv = (lam I - K + v v^T)^-1 (I - v v^T) dK v`, which needs only the
+    top eigenvalue to be simple. `eigh`'s own JVP divides by every eigenvalue
+    gap, so the repeated lower eigenvalues of exact data (the mean of equal
+    rotations has spectrum `(N, 0, 0, 0)`) made its gradient NaN.
+    """
+    _, vecs = jnp.linalg.eigh(k)
+    q = vecs[..., :, -1]
+    return q * _canon_sign(q)[..., None]
+
+
+@_top_eigvec.defjvp
+def _top_eigvec_jvp(primals, tangents):
+    (k,), (dk,) = primals, tangents
+    v = _top_eigvec(k)
+    return v, eigvec_tangent(k, v, dk)
+
+
+def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quaternion:
+    """Chordal L2 mean along `axis`, as SciPy's `Rotation.mean`.
+
+    The rotation minimising `sum_i w_i |R - R_i|_F^2`: the top eigenvector of
+    `sum_i w_i q_i q_i^T` (Markley, Cheng, Crassidis & Oshman 2007, "Averaging
+    quaternions"), independent of the signs of the `q_i`. Returned canonical
+    (`w >= 0`). Its gradient is finite whenever the top eigenvalue is simple.
+
+    **Arguments:** `q` `(..., 4)`; `weights` broadcastable to `q.shape[:-1]`,
+    non-negative; `axis`: the batch axis to reduce (an int or a tuple).
+    """
+    q = check_last(q, 4, "q")
+    batch_nd = q.ndim - 1
+    axes = (axis,) if isinstance(axis, int) else tuple(axis)
+    for a in axes:
+        if not -batch_nd <= a < batch_nd:
+            raise ValueError(
+                f"`axis` {a} is out of range for `q` of batch shape {tuple(q.shape[:-1])}."
+            )
+    axes = tuple(a % batch_nd for a in axes)
+    if weights is None:
+        w = jnp.ones(q.shape[:-1], dtype=q.dtype)
+    else:
+        w = as_float(weights, "weights")
+        same_dtype("q", q, "weights", w)
+        try:
+            w = jnp.broadcast_to(w, q.shape[:-1])
+        except ValueError:
+            raise ValueError(
+                f"`weights` of shape {tuple(w.shape)} does not broadcast to the batch "
+                f"shape {tuple(q.shape[:-1])} of `q`."
+            ) from None
+    m = jnp.sum((w[..., None, None] * q[..., :, None]) * q[..., None, :], axis=axes)
+    return _top_eigvec(m)
+
+
+def align_vectors(
+    a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None
+) -> tuple[Quaternion, Scalar]:
+    """The rotation that best maps the vectors `b` onto `a` (Wahba's problem).
+
+    Minimises `sum_i w_i |a_i - R b_i|^2` over rotations, as SciPy's
+    `Rotation.align_vectors`, and returns `(q, rssd)` with `rssd` the root of
+    that weighted sum (at the optimum). Solved by Davenport's q-method: `q` is
+    the top eigenvector of `K(B)`, `B = sum_i w_i a_i b_i^T`. For a single pair of
+    vectors the problem is degenerate and the minimal rotation
+    (`from_two_vectors(b, a)`) is returned, as SciPy does.
+
+    **Arguments:** `a`, `b`: `(..., N, 3)`; `weights`: `(..., N)` non-negative.
+    """
+    a = check_last(a, 3, "a")
+    b = check_last(b, 3, "b")
+    same_dtype("a", a, "b", b)
+    if a.ndim < 2 or b.ndim < 2 or a.shape[-2] != b.shape[-2]:
+        raise ValueError(
+            "`a` and `b` must have shape (..., N, 3) with the same N, got shapes "
+            f"{tuple(a.shape)} and {tuple(b.shape)}."
+        )
+    batch = broadcast_batch(a=a.shape[:-2], b=b.shape[:-2])
+    n = a.shape[-2]
+    if weights is None:
+        w = jnp.ones(batch + (n,), dtype=a.dtype)
+    else:
+        w = as_float(weights, "weights")
+        same_dtype("a", a, "weights", w)
+        if w.ndim == 0 or w.shape[-1] != n:
+            raise ValueError(f"`weights` must have shape (..., {n}), got shape {tuple(w.shape)}.")
+    if n == 1:
+        q = from_two_vectors(b[..., 0, :], a[..., 0, :])
+    else:
+        bmat = jnp.einsum("...n,...ni,...nj->...ij", w, a, b)
+        q = _top_eigvec(davenport(bmat))
+    rb = jnp.einsum("...ij,...nj->...ni", to_matrix(q), b)
+    resid = jnp.sum(w * jnp.sum((a - rb) ** 2, axis=-1), axis=-1)
+    zero = resid <= 0
+    return q, jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, resid)))

@@ -1,0 +1,57 @@
+"""Shared samplers and comparison helpers for the tests."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+BATCH_SHAPES = [(), (1,), (3, 1, 2, 1)]
+
+
+def random_quats(rng: np.random.Generator, shape=(), dtype=np.float64) -> np.ndarray:
+    g = rng.normal(size=tuple(shape) + (4,))
+    return (g / np.linalg.norm(g, axis=-1, keepdims=True)).astype(dtype)
+
+
+def random_vectors(rng, shape=(), scale=1.0, dtype=np.float64) -> np.ndarray:
+    return (scale * rng.normal(size=tuple(shape) + (3,))).astype(dtype)
+
+
+def near_identity(rng, shape=(), eps=1e-7) -> np.ndarray:
+    r = rng.normal(size=tuple(shape) + (3,))
+    r = eps * r / np.linalg.norm(r, axis=-1, keepdims=True)
+    th = np.linalg.norm(r, axis=-1, keepdims=True)
+    return np.concatenate([np.cos(th / 2), np.sin(th / 2) * r / th], axis=-1)
+
+
+def assert_rot_close(p, q, atol):
+    """Equal as rotations: q or -q."""
+    p, q = np.asarray(p, np.float64), np.asarray(q, np.float64)
+    d = np.minimum(np.abs(p - q).max(axis=-1), np.abs(p + q).max(axis=-1))
+    assert np.all(d <= atol), f"max rotation mismatch {d.max():.3e} > {atol:.1e}"
+
+
+def central_jacobian(f, x, h=1e-6):
+    """Central-difference Jacobian of f at x (float64), shape f(x).shape + x.shape."""
+    x = np.asarray(x, np.float64)
+    fx = np.asarray(f(jnp.asarray(x)))
+    jac = np.zeros(fx.shape + x.shape)
+    for idx in np.ndindex(*x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h
+        fp = np.asarray(f(jnp.asarray(x + e)))
+        fm = np.asarray(f(jnp.asarray(x - e)))
+        jac[(...,) + idx] = (fp - fm) / (2 * h)
+    return jac
+
+
+def check_grads_3ways(f, x, atol=1e-7, fd_atol=1e-6, h=1e-6):
+    """jacfwd == jacrev (tight) and both == central differences; all finite."""
+    x = jnp.asarray(x, jnp.float64)
+    jf = np.asarray(jax.jacfwd(f)(x))
+    jr = np.asarray(jax.jacrev(f)(x))
+    assert np.all(np.isfinite(jf)), "jacfwd not finite"
+    assert np.all(np.isfinite(jr)), "jacrev not finite"
+    np.testing.assert_allclose(jf, jr, atol=atol, rtol=0)
+    fd = central_jacobian(f, x, h)
+    np.testing.assert_allclose(jf, fd, atol=fd_atol, rtol=0)
+    return jf
