@@ -1,0 +1,102 @@
+"""A lineax solver for block-tridiagonal operators, found by colored probing.
+
+The Hessian of the spline energy couples only neighbouring keys, so it is
+block tridiagonal. Three matrix-vector products per block column (probe vectors
+that are 1 on every third block, "coloring") recover every block exactly, after
+which a block Thomas elimination solves in O(n b^3). A dense solve of the same
+system is O(n^3 b^3): at 10^4 keys with 12 unknowns per key, 1.7e15 flops.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+from jaxtyping import Array
+
+
+def _probe_blocks(operator: lx.AbstractLinearOperator, n: int, b: int, dtype):
+    """Diagonal, lower and upper blocks `(n, b, b)` of a block-tridiagonal operator."""
+    idx = jnp.arange(n)
+    probes = []
+    for color in range(3):
+        on = (idx % 3 == color).astype(dtype)
+        for k in range(b):
+            probes.append(on[:, None] * jax.nn.one_hot(k, b, dtype=dtype)[None, :])
+    probes = jnp.stack(probes)  # (3b, n, b)
+    cols = jax.vmap(operator.mv)(probes).reshape(3, b, n, b)  # [color, k, row block, row]
+    color_of = idx % 3
+    # H[j, j] e_k lives in probe (j % 3, k); H[j, j-1] e_k in ((j-1) % 3, k).
+    diag = cols[color_of, :, idx, :]  # (n, b[k], b[row])
+    lower = cols[(color_of - 1) % 3, :, idx, :]
+    upper = cols[(color_of + 1) % 3, :, idx, :]
+    swap = lambda m: jnp.swapaxes(m, -1, -2)  # noqa: E731  (k = column, row) -> (row, col)
+    lower = swap(lower).at[0].set(0.0)
+    upper = swap(upper).at[-1].set(0.0)
+    return swap(diag), lower, upper
+
+
+def block_thomas(diag: Array, lower: Array, upper: Array, rhs: Array) -> Array:
+    """Solve the block-tridiagonal system `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`."""
+
+    def forward(carry, blocks):
+        c_prev, d_prev = carry
+        dj, lj, uj, rj = blocks
+        m = dj - lj @ c_prev
+        c = jnp.linalg.solve(m, uj)
+        d = jnp.linalg.solve(m, rj - lj @ d_prev)
+        return (c, d), (c, d)
+
+    b = diag.shape[-1]
+    init = (jnp.zeros((b, b), diag.dtype), jnp.zeros((b,), diag.dtype))
+    _, (cs, ds) = jax.lax.scan(forward, init, (diag, lower, upper, rhs))
+
+    def backward(x_next, blocks):
+        c, d = blocks
+        x = d - c @ x_next
+        return x, x
+
+    _, xs = jax.lax.scan(backward, jnp.zeros((b,), diag.dtype), (cs, ds), reverse=True)
+    return xs
+
+
+class BlockTridiagonal(lx.AbstractLinearSolver):
+    """Direct solver for operators on `(n, b)` arrays that are block tridiagonal.
+
+    The caller promises the structure; it is not checked. Well posed (square,
+    non-singular) operators only.
+    """
+
+    def init(self, operator, options: dict[str, Any]):
+        struct = operator.in_structure()
+        n, b = struct.shape
+        return _probe_blocks(operator, n, b, struct.dtype)
+
+    def compute(self, state, vector, options: dict[str, Any]):
+        diag, lower, upper = state
+        x = block_thomas(diag, lower, upper, vector)
+        ok = jnp.all(jnp.isfinite(x))
+        result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular)
+        return x, result, {}
+
+    def transpose(self, state, options: dict[str, Any]):
+        diag, lower, upper = state
+        t = lambda m: jnp.swapaxes(m, -1, -2)  # noqa: E731
+        # (A^T)[j, j-1] = A[j-1, j]^T = U_{j-1}^T and (A^T)[j, j+1] = L_{j+1}^T.
+        new_lower = jnp.concatenate([jnp.zeros_like(upper[:1]), t(upper[:-1])])
+        new_upper = jnp.concatenate([t(lower[1:]), jnp.zeros_like(lower[:1])])
+        return (t(diag), new_lower, new_upper), options
+
+    def conj(self, state, options: dict[str, Any]):
+        return state, options
+
+    def assume_full_rank(self) -> bool:
+        return True
+
+    def allow_dependent_columns(self, operator) -> bool:
+        return False
+
+    def allow_dependent_rows(self, operator) -> bool:
+        return False

@@ -1,0 +1,89 @@
+"""Cumulative cubic B-splines on S^3 (Kim, Kim & Shin 1995): C2, approximating."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .._algebra import _mul
+from .._expmap import _exp_pure
+from ._classic import _rel_log
+from ._curve import AbstractCurve, check_times_keys, unflip
+
+
+def _basis(knots: Array, s: Array, t: Array) -> list[Array]:
+    """The four non-zero cubic B-spline basis functions at `t` in span `s`.
+
+    Cox-de Boor recursion in the triangular form of Piegl & Tiller
+    (The NURBS Book, algorithm A2.2), unrolled for degree 3; elementwise, so
+    `jax.jvp` in `t` gives exact derivatives.
+    """
+    left = [None] + [t - knots[s + 1 - j] for j in (1, 2, 3)]
+    right = [None] + [knots[s + j] - t for j in (1, 2, 3)]
+    n = [jnp.ones_like(t)]
+    for j in (1, 2, 3):
+        saved = jnp.zeros_like(t)
+        new = []
+        for r in range(j):
+            temp = n[r] / (right[r + 1] + left[j - r])
+            new.append(saved + right[r + 1] * temp)
+            saved = left[j - r] * temp
+        new.append(saved)
+        n = new
+    return n
+
+
+class BSpline(AbstractCurve):
+    """Cumulative cubic B-spline: `q(t) = P_i prod_j exp(W_i+j Bc_j(t))`."""
+
+    times: Float[Array, " n"]
+    keys: Float[Array, "n 4"]
+    padded: Float[Array, "n+2 4"]  # control points with one phantom at each end
+    steps: Float[Array, "n+1 3"]  # W_k = log(P_k-1* P_k), half-angle units
+    knot_vector: Float[Array, " n+6"]
+
+    def _segment(self, i, u):
+        h = self.times[i + 1] - self.times[i]
+        t = self.times[i] + u * h
+        n = _basis(self.knot_vector, i + 3, t)
+        # cumulative basis: Bc_j = sum_{k >= j} N_k
+        c3 = n[3]
+        c2 = n[2] + c3
+        c1 = n[1] + c2
+        q = self.padded[i]
+        for c, k in ((c1, 1), (c2, 2), (c3, 3)):
+            q = _mul(q, _exp_pure(c[..., None] * self.steps[i + k - 1]))
+        return q
+
+
+def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
+    """Cumulative cubic B-spline on S^3 (Kim, Kim & Shin, SIGGRAPH 95), C2, approximating.
+
+    `knots` `(n,)` strictly increasing, `control` `(n, 4)`: control point `P_i` belongs
+    to knot `t_i`, and on `[t_i, t_i+1]` the curve is
+
+    `q(t) = P_i-1 exp(W_i Bc_1(t)) exp(W_i+1 Bc_2(t)) exp(W_i+2 Bc_3(t))`,
+
+    with `W_k = log(P_k-1^-1 P_k)` and `Bc_j = sum_{k >= j} N_k` the cumulative cubic
+    B-spline basis: the curve replaces the sum `sum_k P_k N_k` of the flat spline
+    by a product of exponentials, and keeps its smoothness (C2). The ends are
+    padded with one geodesic reflection each, `P_-1 = P_0 (P_1^-1 P_0)` and
+    `P_n = P_n-1 (P_n-2^-1 P_n-1)`, and the knot vector with the end spacings, so
+    that equal knot spacing gives the uniform B-spline. The curve passes near,
+    not through, the control points: for equal spacing,
+    `q(t_i) = P_i-1 exp(5/6 W_i) exp(1/6 W_i+1)`.
+    """
+    knots, control = check_times_keys(knots, control, names=("knots", "control"))
+    control = unflip(control)
+    first = _mul(control[0], _mul(_conj4(control[1]), control[0]))
+    last = _mul(control[-1], _mul(_conj4(control[-2]), control[-1]))
+    padded = jnp.concatenate([first[None], control, last[None]], axis=0)
+    h0, h1 = knots[1] - knots[0], knots[-1] - knots[-2]
+    k = jnp.arange(1, 4, dtype=knots.dtype)
+    knot_vector = jnp.concatenate([knots[0] - h0 * k[::-1], knots, knots[-1] + h1 * k])
+    steps = _rel_log(padded[:-1], padded[1:])
+    return BSpline(knots, control, padded, steps, knot_vector)
+
+
+def _conj4(q: Array) -> Array:
+    return q * jnp.asarray([1, -1, -1, -1], dtype=q.dtype)

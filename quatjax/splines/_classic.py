@@ -1,0 +1,142 @@
+"""Closed-form curves through keys: piecewise slerp, squad and spherical Catmull-Rom."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .._algebra import _conj, _mul
+from .._expmap import _exp_pure, _log_unit_vec
+from ._curve import AbstractCurve, check_times_keys, unflip
+
+
+def _rel_log(a: Array, b: Array) -> Array:
+    """Vector part of `log(a* b)` (half-angle units): the body-frame step from a to b."""
+    return _log_unit_vec(_mul(_conj(a), b))
+
+
+def _geodesic(a: Array, b: Array, u: Array) -> Array:
+    """`a (a* b)^u`: slerp *without* the shorter-arc flip (the curve code keeps signs)."""
+    return _mul(a, _exp_pure(u[..., None] * _rel_log(a, b)))
+
+
+def _key_tangents(times: Array, keys: Array) -> Array:
+    """Catmull-Rom body-frame tangents `V_i` at the keys (half-angle units per second).
+
+    Interior: the three-point derivative for unequal intervals,
+    `V = [h0 L+/h1 + h1 (-L-)/h0] / (h0 + h1)` with `L+ = log(q_i* q_i+1)`,
+    `L- = log(q_i* q_i-1)`, `h0`, `h1` the intervals before and after key `i`;
+    it reduces to Shoemake's `(L+ - L-)/2h` for equal intervals. Ends: the chord
+    rate of the end segment.
+    """
+    h = jnp.diff(times)
+    fwd = _rel_log(keys[:-1], keys[1:])  # (n-1, 3): step i -> i+1 in frame i
+    bwd = -_rel_log(keys[1:], keys[:-1])  # (n-1, 3): -log(q_{i+1}* q_i), frame i+1
+    if keys.shape[0] == 2:
+        return jnp.stack([fwd[0] / h[0], bwd[0] / h[0]])
+    h0, h1 = h[:-1, None], h[1:, None]
+    interior = (h0 * fwd[1:] / h1 + h1 * bwd[:-1] / h0) / (h0 + h1)
+    return jnp.concatenate([fwd[:1] / h[0], interior, bwd[-1:] / h[-1]], axis=0)
+
+
+class PiecewiseSlerp(AbstractCurve):
+    """Slerp between consecutive keys: C0, constant angular velocity per segment."""
+
+    times: Float[Array, " n"]
+    keys: Float[Array, "n 4"]
+    steps: Float[Array, "n-1 3"]  # log(q_i* q_i+1), half-angle units
+
+    def _segment(self, i, u):
+        return _mul(self.keys[i], _exp_pure(u[..., None] * self.steps[i]))
+
+
+def piecewise_slerp(times: ArrayLike, keys: ArrayLike) -> PiecewiseSlerp:
+    """Piecewise slerp through `keys` `(n, 4)` at `times` `(n,)`: C0.
+
+    On `[t_i, t_i+1]`, `q(t) = q_i (q_i* q_i+1)^u` with `u = (t - t_i)/(t_i+1 - t_i)`.
+    """
+    times, keys = check_times_keys(times, keys)
+    keys = unflip(keys)
+    return PiecewiseSlerp(times, keys, _rel_log(keys[:-1], keys[1:]))
+
+
+class Squad(AbstractCurve):
+    """Shoemake's spherical quadrangle interpolation: C1."""
+
+    times: Float[Array, " n"]
+    keys: Float[Array, "n 4"]
+    outgoing: Float[Array, "n 4"]  # a_i, used on segment i
+    incoming: Float[Array, "n 4"]  # b_i, used on segment i-1
+
+    def _segment(self, i, u):
+        q0, q1 = self.keys[i], self.keys[i + 1]
+        a, b = self.outgoing[i], self.incoming[i + 1]
+        outer = _geodesic(q0, q1, u)
+        inner = _geodesic(a, b, u)
+        return _geodesic(outer, inner, 2.0 * u * (1.0 - u))
+
+
+def squad(times: ArrayLike, keys: ArrayLike) -> Squad:
+    """Shoemake's squad (SIGGRAPH 85 course notes 1987) through `keys` at `times`:
+
+    `squad(u) = slerp(slerp(q_i, q_i+1; u), slerp(a_i, b_i+1; u); 2u(1 - u))`.
+
+    With equal intervals `a_i = b_i = q_i exp(-(L+ + L-)/4)` (Shoemake). For
+    unequal intervals the inner points are split, `a_i = q_i exp((V h1 - L+)/2)`
+    and `b_i = q_i exp((-L- - V h0)/2)`, with `V` the Catmull-Rom tangent
+    (`_key_tangents`), which makes the velocity at key `i` equal to `V` from both
+    sides: C1 for any key times. Ends: `a_0 = q_0`, `b_n-1 = q_n-1`.
+
+    Every slerp follows the curve's own signs, never the "shorter arc": the
+    outer slerp of numpy-quaternion's squad takes the shorter arc between the
+    two inner curves and jumps by about 180 degrees mid-segment once neighbouring
+    keys are 100-170 degrees apart; this one stays continuous.
+    """
+    times, keys = check_times_keys(times, keys)
+    keys = unflip(keys)
+    h = jnp.diff(times)[:, None]
+    v = _key_tangents(times, keys)
+    fwd = _rel_log(keys[:-1], keys[1:])
+    bwd = -_rel_log(keys[1:], keys[:-1])
+    # outgoing at keys 0..n-2 uses the next interval; incoming at 1..n-1 the previous.
+    xa = 0.5 * (v[:-1] * h - fwd)
+    xb = 0.5 * (bwd - v[1:] * h)
+    zero = jnp.zeros((1, 3), keys.dtype)
+    xa = jnp.concatenate([zero, xa[1:], zero], axis=0)  # a_0 = q_0 (and a_n-1 unused)
+    xb = jnp.concatenate([zero, xb[:-1], zero], axis=0)  # b_n-1 = q_n-1 (b_0 unused)
+    return Squad(times, keys, _mul(keys, _exp_pure(xa)), _mul(keys, _exp_pure(xb)))
+
+
+class CatmullRom(AbstractCurve):
+    """Spherical cubic Bezier segments with Catmull-Rom tangents (De Casteljau): C1."""
+
+    times: Float[Array, " n"]
+    keys: Float[Array, "n 4"]
+    control: Float[Array, "n-1 2 4"]  # the two inner Bezier points of each segment
+
+    def _segment(self, i, u):
+        p0, p3 = self.keys[i], self.keys[i + 1]
+        p1, p2 = self.control[i, 0], self.control[i, 1]
+        a, b, c = _geodesic(p0, p1, u), _geodesic(p1, p2, u), _geodesic(p2, p3, u)
+        d, e = _geodesic(a, b, u), _geodesic(b, c, u)
+        return _geodesic(d, e, u)
+
+
+def catmull_rom(times: ArrayLike, keys: ArrayLike) -> CatmullRom:
+    """Catmull-Rom on the sphere (Shoemake's Bezier construction, SIGGRAPH 85).
+
+    Each segment is a spherical cubic Bezier curve evaluated by De Casteljau's
+    algorithm with slerp (three nested levels), with inner points
+    `p1 = q_i exp(V_i h/3)` and `p2 = q_i+1 exp(-V_i+1 h/3)`: a cubic Bezier leaves
+    its first point with velocity `3 log(p0* p1)`, so the body angular velocity at
+    every key is `2 V_i` from both sides, C1 for any key times. `V` is the
+    three-point tangent of `_key_tangents` (Shoemake's Double/Bisect points give
+    the same tangent direction for equal intervals).
+    """
+    times, keys = check_times_keys(times, keys)
+    keys = unflip(keys)
+    h = jnp.diff(times)[:, None]
+    v = _key_tangents(times, keys)
+    p1 = _mul(keys[:-1], _exp_pure(v[:-1] * h / 3.0))
+    p2 = _mul(keys[1:], _exp_pure(-v[1:] * h / 3.0))
+    return CatmullRom(times, keys, jnp.stack([p1, p2], axis=1))

@@ -1,0 +1,151 @@
+"""The curve interface shared by every rotation curve, and the checks of its inputs."""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from .._algebra import _conj, _mul, _norm2
+from .._base import as_float
+
+
+class AbstractCurve(eqx.Module):
+    """A rotation curve `q(t)` on `[times[0], times[-1]]`, a PyTree.
+
+    Every curve is evaluated in O(1) per sample: the segment is found with
+    `searchsorted`, then a closed form is evaluated. Outside the time range
+    the curve is **clamped**: it holds the end orientation, with zero angular
+    velocity and acceleration (the same for every curve).
+
+    Angular velocity and acceleration are exact: `jax.jvp` through the closed
+    form, never finite differences. With `q' = dq/dt`:
+
+    - world frame: `omega = 2 q' q*`, `alpha = d(omega)/dt = 2 (q'' q* + q' q'*)`;
+    - body frame: `omega_b = 2 q* q'`, `alpha_b = 2 (q'* q' + q* q'')`.
+
+    **Fields:** `times` `(n,)`; `keys` `(n, 4)`: the key (or control) rotations,
+    normalised and made sign-continuous (`keys[i] . keys[i+1] >= 0`).
+    """
+
+    times: eqx.AbstractVar[Float[Array, " n"]]
+    keys: eqx.AbstractVar[Float[Array, "n 4"]]
+
+    @abc.abstractmethod
+    def _segment(self, i: Int[Array, "..."], u: Float[Array, "..."]) -> Float[Array, "... 4"]:
+        """Orientation on segment `i` at local parameter `u` in `[0, 1]`."""
+
+    def _locate(self, t: Array) -> tuple[Array, Array]:
+        times = self.times
+        t0, t1 = times[0], times[-1]
+        # `where`, not `clip`: at exactly an end the derivative must come from inside
+        # (jnp.clip's derivative is 1/2 at its bounds).
+        tc = jnp.where(t < t0, t0, jnp.where(t > t1, t1, t))
+        i = jnp.clip(jnp.searchsorted(times, tc, side="right") - 1, 0, times.shape[0] - 2)
+        u = (tc - times[i]) / (times[i + 1] - times[i])
+        return i, u
+
+    def __call__(self, t: ArrayLike) -> Float[Array, "... 4"]:
+        """Orientation at times `t` (any shape) -> `t.shape + (4,)`."""
+        t = jnp.asarray(t, dtype=self.times.dtype)
+        i, u = self._locate(t)
+        return self._segment(i, u)
+
+    def _derivatives(self, t: ArrayLike):
+        t = jnp.asarray(t, dtype=self.times.dtype)
+        ones = jnp.ones_like(t)
+
+        def first(s):
+            return jax.jvp(self.__call__, (s,), (ones,))
+
+        (q, dq), (_, ddq) = jax.jvp(first, (t,), (ones,))
+        return q, dq, ddq
+
+    def angular_velocity(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
+        """Angular velocity (rad/s) at `t` -> `t.shape + (3,)`, world or body frame."""
+        _check_frame(frame)
+        t = jnp.asarray(t, dtype=self.times.dtype)
+        ones = jnp.ones_like(t)
+        q, dq = jax.jvp(self.__call__, (t,), (ones,))
+        w = _mul(dq, _conj(q)) if frame == "world" else _mul(_conj(q), dq)
+        return 2.0 * w[..., 1:]
+
+    def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
+        """Angular acceleration (rad/s^2) at `t` -> `t.shape + (3,)`, world or body frame."""
+        _check_frame(frame)
+        q, dq, ddq = self._derivatives(t)
+        if frame == "world":
+            a = _mul(ddq, _conj(q)) + _mul(dq, _conj(dq))
+        else:
+            a = _mul(_conj(dq), dq) + _mul(_conj(q), ddq)
+        return 2.0 * a[..., 1:]
+
+
+def _check_frame(frame: str) -> None:
+    if frame not in ("world", "body"):
+        raise ValueError(f"`frame` must be 'world' or 'body', got {frame!r}.")
+
+
+def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys")):
+    """Validate `(times, keys)`: shapes at trace time, strictly increasing times at run time."""
+    tn, kn = names
+    keys = as_float(keys, kn)
+    if keys.ndim != 2 or keys.shape[-1] != 4:
+        raise ValueError(f"`{kn}` must have shape (n, 4), got shape {tuple(keys.shape)}.")
+    times = as_float(times, tn)
+    if times.dtype != keys.dtype:
+        times = times.astype(keys.dtype)
+    if times.ndim != 1:
+        raise ValueError(f"`{tn}` must have shape (n,), got shape {tuple(times.shape)}.")
+    if times.shape[0] != keys.shape[0]:
+        raise ValueError(
+            f"`{tn}` and `{kn}` must have the same length, got {times.shape[0]} and {keys.shape[0]}."
+        )
+    if keys.shape[0] < 2:
+        raise ValueError(f"A curve needs at least 2 keys, got {keys.shape[0]}.")
+    times = eqx.error_if(
+        times,
+        jnp.any(jnp.diff(times) <= 0) | jnp.any(~jnp.isfinite(times)),
+        f"`{tn}` must be finite and strictly increasing.",
+    )
+    return times, keys
+
+
+def unflip(keys: Array) -> Array:
+    """Normalise keys and flip signs so that neighbours lie in one hemisphere.
+
+    `q` and `-q` are one rotation; choosing `keys[i] . keys[i+1] >= 0` makes each
+    segment take the shorter arc (steps below 180 degrees stay continuous).
+    """
+    keys = keys * jax.lax.rsqrt(_norm2(keys))[..., None]
+    d = jnp.sum(keys[1:] * keys[:-1], axis=-1)
+    flips = jnp.where(d < 0, -1.0, 1.0).astype(keys.dtype)
+    signs = jnp.concatenate([jnp.ones((1,), keys.dtype), jnp.cumprod(flips)])
+    return keys * signs[:, None]
+
+
+def gauss_legendre(order: int, dtype) -> tuple[Array, Array]:
+    """Gauss-Legendre nodes and weights on `[0, 1]`."""
+    x, w = np.polynomial.legendre.leggauss(order)
+    return jnp.asarray(0.5 * (x + 1.0), dtype), jnp.asarray(0.5 * w, dtype)
+
+
+def energy(curve: AbstractCurve, order: int = 16) -> Float[Array, ""]:
+    """`J = integral |angular acceleration|^2 dt` over `[times[0], times[-1]]`.
+
+    Gauss-Legendre quadrature with `order` nodes per segment (exact for
+    polynomial integrands of degree `2 order - 1`). Body and world
+    accelerations have equal norms. Impulses at the keys (piecewise slerp's
+    velocity jumps) are not counted: within each segment slerp has `J = 0`.
+    Barr et al.'s S^3 "tangential acceleration" energy is `J / 4`.
+    """
+    times = curve.times
+    x, w = gauss_legendre(order, times.dtype)
+    h = jnp.diff(times)
+    t = times[:-1, None] + h[:, None] * x[None, :]
+    a = curve.angular_acceleration(t, frame="body")
+    return jnp.sum(h[:, None] * w[None, :] * jnp.sum(a * a, axis=-1))

@@ -1,0 +1,403 @@
+"""Minimal-acceleration interpolation of orientations (Barr et al. 1992; Ramamoorthi & Barr 1997).
+
+The curve through keys `q_i` at times `t_i` minimising
+
+    J = integral |omega'(t)|^2 dt,     q' = 1/2 q (0, omega)  (body angular velocity)
+
+(Barr, Currin, Gabriel & Hughes 1992: their S^3 "tangential acceleration" energy
+is J/4). The optimum is a Riemannian cubic of the bi-invariant metric:
+`omega''' = -omega x omega''` on each segment, with `q`, `omega`, `omega'`
+continuous at the keys (C2), `omega' = 0` at free ("natural") ends.
+
+Representation (ours, in the spirit of Ramamoorthi & Barr's "simple cubic basis
+functions and unconstrained minimisation"): on segment `i`,
+
+    q(t) = q_i Exp(r(u)),   u = (t - t_i) / h_i,
+
+with `r` a polynomial in `u` of degree 7 with values in R^3 (rotation vectors):
+the quintic Hermite interpolant of `r(0) = 0`, `r(1) = Log(q_i^-1 q_i+1)` and of
+first and second derivatives derived from the *key unknowns* `(omega_i,
+alpha_i)` (body angular velocity and acceleration at each key), plus two
+"bubble" terms `u^3 (1-u)^3 (b0 + b1 (2u - 1))` that vanish to second order at
+both ends. Whatever the unknowns, the curve interpolates every key and is C2 by
+construction; the solver only lowers J. The right-end data use the right
+Jacobian of Exp: `omega = J_r(r) r'` and `alpha = J_r(r) r'' + (dJ_r[r'] r')`,
+inverted exactly.
+
+Why degree 7: keys about one axis give the scalar cubic spline exactly (degree 3
+is in the family); for curved paths the bubbles absorb what the Hermite quintic
+cannot. Measured on 20 random keys with 90-degree steps and random intervals:
+J = 254.608840 with no bubbles, 254.593314 with one, 254.591794 with two (the
+default) and 254.591762 with three, so two bubbles are about 1.3e-7 (relative)
+above the three-bubble curve (four bubbles made Newton stall at 1e-10).
+
+Solver: Newton's method on grad J = 0 (`optimistix.Newton`), whose Hessian is
+block tridiagonal (segment i couples keys i and i+1 only), solved by
+`BlockTridiagonal`: O(n) per iteration. Started from Catmull-Rom tangents, it
+converges quadratically, in 3-6 iterations. Gradients with respect to keys,
+times and end velocities come from the implicit function theorem
+(`optimistix.ImplicitAdjoint` with the same banded solver), never by unrolling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Float
+
+from .._algebra import _conj, _mul, _norm2
+from .._base import as_float
+from .._conversions import to_matrix
+from .._expmap import _exp_pure
+from ._banded import BlockTridiagonal
+from ._classic import _key_tangents, _rel_log
+from ._curve import AbstractCurve, check_times_keys, gauss_legendre, unflip
+
+N_BUBBLES = 2
+DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
+BLOCK = 6 + 3 * N_BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
+QUAD_ORDER = 12
+
+
+def _hermite_matrix() -> np.ndarray:
+    """Power-basis coefficients `(DEGREE + 1, 6 + N_BUBBLES)` of the segment basis.
+
+    Columns: the quintic Hermite basis for `p0, v0, a0, p1, v1, a1` (values and
+    u-derivatives at u = 0 and 1), then the bubbles `u^3 (1-u)^3 (2u - 1)^k`.
+    """
+    cols = []
+    # Solve for each quintic Hermite basis function from its end conditions.
+    rows = []
+    for u in (0.0, 1.0):
+        rows.append([u**k for k in range(6)])
+        rows.append([k * u ** (k - 1) if k >= 1 else 0.0 for k in range(6)])
+        rows.append([k * (k - 1) * u ** (k - 2) if k >= 2 else 0.0 for k in range(6)])
+    v = np.linalg.inv(np.asarray(rows))  # columns: p0, v0, a0, p1, v1, a1
+    for j in range(6):
+        cols.append(np.concatenate([v[:, j], np.zeros(DEGREE - 5)]))
+    bubble = np.polynomial.Polynomial([0, 0, 0, 1]) * np.polynomial.Polynomial([1, -1]) ** 3
+    for k in range(N_BUBBLES):
+        p = bubble * np.polynomial.Polynomial([-1, 2]) ** k
+        c = np.zeros(DEGREE + 1)
+        c[: len(p.coef)] = p.coef
+        cols.append(c)
+    return np.stack(cols, axis=1)
+
+
+_HERMITE = _hermite_matrix()
+
+
+def _poly(c: Array, u: Array) -> tuple[Array, Array, Array]:
+    """Value and first two u-derivatives of `sum_k c_k u^k`; `c` is `(..., DEGREE + 1, 3)`."""
+    deg = c.shape[-2] - 1
+    p = c[..., deg, :]
+    dp = jnp.zeros_like(p)
+    ddp = jnp.zeros_like(p)
+    u = u[..., None]
+    for k in range(deg - 1, -1, -1):
+        ddp = ddp * u + 2.0 * dp
+        dp = dp * u + p
+        p = p * u + c[..., k, :]
+    return p, dp, ddp
+
+
+def _exp_rv(r: Array) -> Array:
+    return _exp_pure(0.5 * r)
+
+
+def _body_rates(r: Array, dr: Array, ddr: Array) -> tuple[Array, Array]:
+    """Body angular velocity and acceleration of `s -> Exp(r + s dr + s^2 ddr / 2)` at 0."""
+
+    def q_of(s):
+        s3 = s[..., None]
+        return _exp_rv(r + s3 * dr + 0.5 * s3 * s3 * ddr)
+
+    def first(s):
+        return jax.jvp(q_of, (s,), (jnp.ones_like(s),))
+
+    zero = jnp.zeros(r.shape[:-1], r.dtype)
+    (q, dq), (_, ddq) = jax.jvp(first, (zero,), (jnp.ones_like(zero),))
+    omega = 2.0 * _mul(_conj(q), dq)[..., 1:]
+    alpha = 2.0 * (_mul(_conj(dq), dq) + _mul(_conj(q), ddq))[..., 1:]
+    return omega, alpha
+
+
+def _right_jacobian(r: Array) -> Array:
+    """`J_r(r)` `(..., 3, 3)`: body angular velocity per unit rate of the rotation vector."""
+    eye = jnp.eye(3, dtype=r.dtype)
+    zero = jnp.zeros_like(r)
+
+    def col(e):
+        return _body_rates(r, jnp.broadcast_to(e, r.shape), zero)[0]
+
+    return jnp.stack([col(eye[k]) for k in range(3)], axis=-1)
+
+
+def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> Array:
+    """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment.
+
+    `left`, `right`: the `(BLOCK,)` unknowns at the segment's two keys; the
+    bubbles of the segment are `left[6:]`.
+    """
+    w0, a0, bubbles = left[..., 0:3], left[..., 3:6], left[..., 6:]
+    w1, a1 = right[..., 0:3], right[..., 3:6]
+    jr = _right_jacobian(delta)
+    rdot1 = jnp.linalg.solve(jr, w1[..., None])[..., 0]  # dr/dt at the right end
+    _, curv = _body_rates(delta, rdot1, jnp.zeros_like(delta))
+    rddot1 = jnp.linalg.solve(jr, (a1 - curv)[..., None])[..., 0]
+    hh = h[..., None]
+    data = [
+        jnp.zeros_like(delta),
+        hh * w0,
+        hh * hh * a0,
+        delta,
+        hh * rdot1,
+        hh * hh * rddot1,
+    ]
+    data += [bubbles[..., 3 * k : 3 * k + 3] for k in range(N_BUBBLES)]
+    data = jnp.stack(data, axis=-2)  # (..., 6 + N_BUBBLES, 3)
+    return jnp.einsum("kj,...jc->...kc", jnp.asarray(_HERMITE, delta.dtype), data)
+
+
+def _segment_alpha(coeffs: Array, h: Array, u: Array) -> Array:
+    """Body angular acceleration at local parameters `u` of segments with `coeffs`."""
+    r, dr, ddr = _poly(coeffs, u)
+    hh = h[..., None]
+    return _body_rates(r, dr / hh, ddr / (hh * hh))[1]
+
+
+class _Problem(eqx.Module):
+    times: Array
+    keys: Array
+    mask: Array  # (n, BLOCK) bool: which unknowns are fixed
+    fixed: Array  # (n, BLOCK) their values
+
+    @property
+    def deltas(self) -> Array:
+        return 2.0 * _rel_log(self.keys[:-1], self.keys[1:])
+
+    def effective(self, x: Array) -> Array:
+        return jnp.where(self.mask, self.fixed, x)
+
+    def coefficients(self, x: Array) -> Array:
+        x = self.effective(x)
+        h = jnp.diff(self.times)
+        return _segment_coefficients(self.deltas, h, x[:-1], x[1:])
+
+    def residuals(self, x: Array) -> Array:
+        """`sqrt(h w_g) alpha(u_g)` per segment and node, and `x - fixed` where fixed."""
+        nodes, weights = gauss_legendre(QUAD_ORDER, x.dtype)
+        h = jnp.diff(self.times)
+        c = self.coefficients(x)
+        alpha = jax.vmap(lambda ci, hi: _segment_alpha(ci, hi, nodes))(c, h)
+        scale = jnp.sqrt(h[:, None, None] * weights[None, :, None])
+        pin = jnp.where(self.mask, x - self.fixed, 0.0)
+        return jnp.concatenate([(scale * alpha).reshape(-1), pin.reshape(-1)])
+
+    def objective(self, x: Array) -> Array:
+        res = self.residuals(x)
+        return 0.5 * jnp.sum(res * res)
+
+
+def _objective(x, problem: _Problem):
+    return problem.objective(x)
+
+
+def _gradient(x, problem: _Problem):
+    return jax.grad(problem.objective)(x)
+
+
+def _residuals(x, problem: _Problem):
+    return problem.residuals(x)
+
+
+class MinimalAcceleration(AbstractCurve):
+    """The interpolating curve of least angular acceleration; see `fit_minimal_acceleration`.
+
+    **Fields:** `times`, `keys`; `coefficients` `(n-1, 8, 3)`: `r(u)` per segment
+    (rotation vector, power basis); `velocities`, `accelerations` `(n, 3)`: body
+    angular velocity and acceleration at the keys; `result`: an
+    `optimistix.RESULTS`; `stats`: the solver's statistics (e.g. `num_steps`).
+    """
+
+    times: Float[Array, " n"]
+    keys: Float[Array, "n 4"]
+    coefficients: Float[Array, "n-1 deg 3"]
+    velocities: Float[Array, "n 3"]
+    accelerations: Float[Array, "n 3"]
+    result: optx.RESULTS
+    stats: dict[str, Any]
+
+    def _segment(self, i, u):
+        r, _, _ = _poly(self.coefficients[i], u)
+        return _mul(self.keys[i], _exp_rv(r))
+
+    def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
+        """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
+
+        The optimum satisfies `d/dt (omega'' + omega x omega') = 0` inside every
+        segment (Noakes' Lie quadratic); the size of this residual, relative to
+        `max |omega'| / h^2`, measures how far the polynomial representation is
+        from the true Riemannian cubic.
+        """
+        t = jnp.asarray(t, self.times.dtype)
+        ones = jnp.ones_like(t)
+
+        def w(s):
+            return self.angular_velocity(s, frame="body")
+
+        def dw(s):
+            return jax.jvp(w, (s,), (ones,))[1]
+
+        def ddw(s):
+            return jax.jvp(dw, (s,), (ones,))[1]
+
+        omega = w(t)
+        d2, d3 = jax.jvp(ddw, (t,), (ones,))
+        return d3 + jnp.cross(omega, d2)
+
+
+def _end_velocity(v, name: str, q: Array, dtype) -> Array | None:
+    if v is None:
+        return None
+    v = as_float(v, name).astype(dtype)
+    if v.shape != (3,):
+        raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}.")
+    v = eqx.error_if(v, ~jnp.all(jnp.isfinite(v)), f"`{name}` must be finite.")
+    # world -> body frame at that key: omega_body = R^T omega_world
+    return to_matrix(q).T @ v
+
+
+def default_solver(dtype) -> optx.Newton:
+    # Newton converges quadratically, so a step of relative size 1e-8 leaves an error
+    # near rounding; 1e-10 was unreachable through rounding at 1000 keys.
+    tol = 1e-8 if dtype == jnp.float64 else 1e-4
+    return optx.Newton(rtol=tol, atol=tol, linear_solver=BlockTridiagonal())
+
+
+def fit_minimal_acceleration(
+    times: ArrayLike,
+    keys: ArrayLike,
+    *,
+    start_velocity: ArrayLike | None = None,
+    end_velocity: ArrayLike | None = None,
+    solver: Any = None,
+    max_steps: int = 64,
+    throw: bool = True,
+) -> MinimalAcceleration:
+    """Fit the interpolating rotation curve of least angular acceleration.
+
+    Minimises `J = integral |omega'|^2 dt` over C2 curves through every key
+    (Barr, Currin, Gabriel & Hughes, SIGGRAPH 92; Ramamoorthi & Barr, SIGGRAPH
+    97); see the module docstring for the representation and the solver.
+
+    **Arguments:**
+
+    - `times`: `(n,)` strictly increasing key times, `n >= 2`.
+    - `keys`: `(n, 4)` key rotations (scalar first); signs and norms do not matter.
+    - `start_velocity`, `end_velocity`: optional world-frame angular velocities
+      (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
+      (zero angular acceleration).
+    - `solver`: `None` (Newton with the banded solver), any optimistix root
+      finder (applied to `grad J`), minimiser (to `J`) or least-squares solver
+      (to the residuals whose squares sum to `J`); or a jaxopt solver instance
+      built with `fun=None` / `residual_fun=None` (e.g. `jaxopt.LBFGS(fun=None)`,
+      `jaxopt.LevenbergMarquardt(residual_fun=None)`), which quatjax fills in.
+    - `max_steps`: the solver's iteration limit.
+    - `throw`: raise if the solve does not converge (also under `jit`); with
+      `False`, inspect `curve.result`.
+
+    **Returns:** a `MinimalAcceleration` curve.
+    """
+    times, keys = check_times_keys(times, keys)
+    keys = eqx.error_if(keys, ~jnp.all(jnp.isfinite(keys)), "`keys` must be finite (no NaN).")
+    keys = eqx.error_if(keys, jnp.any(_norm2(keys) == 0), "`keys` must be non-zero quaternions.")
+    keys = unflip(keys)
+    dtype = keys.dtype
+    n = keys.shape[0]
+    v0 = _end_velocity(start_velocity, "start_velocity", keys[0], dtype)
+    v1 = _end_velocity(end_velocity, "end_velocity", keys[-1], dtype)
+
+    mask = np.zeros((n, BLOCK), bool)
+    mask[-1, 6:] = True  # the last key has no segment after it: no bubbles
+    fixed = jnp.zeros((n, BLOCK), dtype)
+    if v0 is None:
+        mask[0, 3:6] = True  # natural: alpha = 0
+    else:
+        mask[0, 0:3] = True
+        fixed = fixed.at[0, 0:3].set(v0)
+    if v1 is None:
+        mask[-1, 3:6] = True
+    else:
+        mask[-1, 0:3] = True
+        fixed = fixed.at[-1, 0:3].set(v1)
+    problem = _Problem(times, keys, jnp.asarray(mask), fixed)
+
+    # Warm start: Catmull-Rom tangents (C1) and zero accelerations and bubbles.
+    y0 = jnp.zeros((n, BLOCK), dtype)
+    y0 = y0.at[:, 0:3].set(2.0 * _key_tangents(times, keys))
+    y0 = problem.effective(y0)
+
+    x, result, stats = _solve(problem, y0, solver, max_steps, throw)
+    x = problem.effective(x)
+    return MinimalAcceleration(
+        times,
+        keys,
+        problem.coefficients(x),
+        x[:, 0:3],
+        x[:, 3:6],
+        result,
+        stats,
+    )
+
+
+def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
+    if solver is None:
+        solver = default_solver(y0.dtype)
+    module = type(solver).__module__ or ""
+    if module.startswith("jaxopt"):
+        return _solve_jaxopt(problem, y0, solver, max_steps, throw)
+    banded = BlockTridiagonal()
+    if isinstance(solver, optx.AbstractRootFinder):
+        adjoint = optx.ImplicitAdjoint(linear_solver=banded)
+        sol = optx.root_find(
+            _gradient, solver, y0, problem, max_steps=max_steps, throw=throw, adjoint=adjoint
+        )
+    elif isinstance(solver, optx.AbstractLeastSquaresSolver):
+        sol = optx.least_squares(_residuals, solver, y0, problem, max_steps=max_steps, throw=throw)
+    elif isinstance(solver, optx.AbstractMinimiser):
+        sol = optx.minimise(_objective, solver, y0, problem, max_steps=max_steps, throw=throw)
+    else:
+        raise ValueError(
+            "`solver` must be an optimistix root finder, minimiser or least-squares solver, "
+            f"or a jaxopt solver; got {type(solver).__name__}."
+        )
+    return sol.value, sol.result, dict(sol.stats)
+
+
+def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
+    fields = {f.name for f in dataclasses.fields(solver)}
+    if "residual_fun" in fields:
+        solver = dataclasses.replace(solver, residual_fun=_residuals, maxiter=max_steps)
+    elif "fun" in fields:
+        solver = dataclasses.replace(solver, fun=_objective, maxiter=max_steps)
+    else:
+        raise ValueError(f"Unsupported jaxopt solver {type(solver).__name__}.")
+    x, state = solver.run(y0, problem)
+    grad = _gradient(x, problem)
+    tol = 1e-6 if y0.dtype == jnp.float64 else 1e-3
+    ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(problem.objective(x)))
+    result = optx.RESULTS.where(
+        ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached
+    )
+    if throw:
+        x = eqx.error_if(
+            x, ~ok, "The jaxopt solver did not converge: the energy gradient is not zero."
+        )
+    return x, result, {"num_steps": state.iter_num}
