@@ -105,7 +105,7 @@ def de_casteljau(p, u):
     """Independent De Casteljau with numpy-quaternion's slerp_evaluate."""
     pts = [npq.as_quat_array(x) for x in p]
     while len(pts) > 1:
-        pts = [npq.slerp_evaluate(a, b, u) for a, b in zip(pts[:-1], pts[1:])]
+        pts = [npq.slerp_evaluate(a, b, u) for a, b in zip(pts[:-1], pts[1:], strict=True)]
     return npq.as_float_array(pts[0])
 
 

@@ -17,8 +17,8 @@ import lineax as lx
 from jaxtyping import Array
 
 
-def _probe_blocks(operator: lx.AbstractLinearOperator, n: int, b: int, dtype):
-    """Diagonal, lower and upper blocks `(n, b, b)` of a block-tridiagonal operator."""
+def _probe_blocks(mv, n: int, b: int, dtype):
+    """Diagonal, lower and upper blocks `(n, b, b)` of the block-tridiagonal map `mv`."""
     idx = jnp.arange(n)
     probes = []
     for color in range(3):
@@ -26,7 +26,7 @@ def _probe_blocks(operator: lx.AbstractLinearOperator, n: int, b: int, dtype):
         for k in range(b):
             probes.append(on[:, None] * jax.nn.one_hot(k, b, dtype=dtype)[None, :])
     probes = jnp.stack(probes)  # (3b, n, b)
-    cols = jax.vmap(operator.mv)(probes).reshape(3, b, n, b)  # [color, k, row block, row]
+    cols = jax.vmap(mv)(probes).reshape(3, b, n, b)  # [color, k, row block, row]
     color_of = idx % 3
     # H[j, j] e_k lives in probe (j % 3, k); H[j, j-1] e_k in ((j-1) % 3, k).
     diag = cols[color_of, :, idx, :]  # (n, b[k], b[row])
@@ -72,7 +72,7 @@ class BlockTridiagonal(lx.AbstractLinearSolver):
     def init(self, operator, options: dict[str, Any]):
         struct = operator.in_structure()
         n, b = struct.shape
-        return _probe_blocks(operator, n, b, struct.dtype)
+        return _probe_blocks(operator.mv, n, b, struct.dtype)
 
     def compute(self, state, vector, options: dict[str, Any]):
         diag, lower, upper = state
@@ -100,3 +100,34 @@ class BlockTridiagonal(lx.AbstractLinearSolver):
 
     def allow_dependent_rows(self, operator) -> bool:
         return False
+
+
+class BlockTridiagonalNormal(BlockTridiagonal):
+    """Least-squares solver for operators `A` whose normal matrix `A^T A` is block tridiagonal.
+
+    Solves `min |A x - b|` through the normal equations `A^T A x = A^T b`, probing
+    `A^T A` with `3 b` products `A^T (A v)`: what Levenberg-Marquardt needs when
+    each residual touches two neighbouring keys. Squaring the condition number
+    costs accuracy only for ill-conditioned `A`; the spline residuals are not.
+    """
+
+    def init(self, operator, options: dict[str, Any]):
+        struct = operator.in_structure()
+        n, b = struct.shape
+        transpose = operator.transpose()
+
+        def normal(v):
+            return transpose.mv(operator.mv(v))
+
+        return _probe_blocks(normal, n, b, struct.dtype), operator
+
+    def compute(self, state, vector, options: dict[str, Any]):
+        blocks, operator = state
+        rhs = operator.transpose().mv(vector)
+        return super().compute(blocks, rhs, options)
+
+    def transpose(self, state, options: dict[str, Any]):
+        raise ValueError("BlockTridiagonalNormal solves forward least-squares problems only.")
+
+    def assume_full_rank(self) -> bool:
+        return True

@@ -103,7 +103,8 @@ def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"))
         raise ValueError(f"`{tn}` must have shape (n,), got shape {tuple(times.shape)}.")
     if times.shape[0] != keys.shape[0]:
         raise ValueError(
-            f"`{tn}` and `{kn}` must have the same length, got {times.shape[0]} and {keys.shape[0]}."
+            f"`{tn}` and `{kn}` must have the same length, "
+            f"got {times.shape[0]} and {keys.shape[0]}."
         )
     if keys.shape[0] < 2:
         raise ValueError(f"A curve needs at least 2 keys, got {keys.shape[0]}.")

@@ -31,10 +31,11 @@ J = 254.608840 with no bubbles, 254.593314 with one, 254.591794 with two (the
 default) and 254.591762 with three, so two bubbles are about 1.3e-7 (relative)
 above the three-bubble curve (four bubbles made Newton stall at 1e-10).
 
-Solver: Newton's method on grad J = 0 (`optimistix.Newton`), whose Hessian is
-block tridiagonal (segment i couples keys i and i+1 only), solved by
-`BlockTridiagonal`: O(n) per iteration. Started from Catmull-Rom tangents, it
-converges quadratically, in 3-6 iterations. Gradients with respect to keys,
+Solver: Levenberg-Marquardt (`optimistix.LevenbergMarquardt`) on the residuals
+`sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose squares sum to J. Each
+residual touches the unknowns of two neighbouring keys only, so the normal
+matrix is block tridiagonal and every step is an O(n) banded solve
+(`BlockTridiagonalNormal`), started from Catmull-Rom tangents. Gradients with respect to keys,
 times and end velocities come from the implicit function theorem
 (`optimistix.ImplicitAdjoint` with the same banded solver), never by unrolling.
 """
@@ -55,7 +56,7 @@ from .._algebra import _conj, _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
-from ._banded import BlockTridiagonal
+from ._banded import BlockTridiagonal, BlockTridiagonalNormal
 from ._classic import _key_tangents, _rel_log
 from ._curve import AbstractCurve, check_times_keys, gauss_legendre, unflip
 
@@ -274,11 +275,14 @@ def _end_velocity(v, name: str, q: Array, dtype) -> Array | None:
     return to_matrix(q).T @ v
 
 
-def default_solver(dtype) -> optx.Newton:
-    # Newton converges quadratically, so a step of relative size 1e-8 leaves an error
-    # near rounding; 1e-10 was unreachable through rounding at 1000 keys.
-    tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return optx.Newton(rtol=tol, atol=tol, linear_solver=BlockTridiagonal())
+def default_solver(dtype) -> optx.LevenbergMarquardt:
+    # Levenberg-Marquardt on the residuals whose squares sum to J, each step a banded
+    # normal-equations solve. Rejected: plain Newton on grad J = 0 with the same
+    # banded solver (quadratic, 5 steps at 90-degree steps) diverged from the
+    # Catmull-Rom start at 150-degree steps (J grew to 3e17); the trust region of
+    # LM makes every step a descent step.
+    tol = 1e-9 if dtype == jnp.float64 else 1e-5
+    return optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=BlockTridiagonalNormal())
 
 
 def fit_minimal_acceleration(
@@ -288,7 +292,7 @@ def fit_minimal_acceleration(
     start_velocity: ArrayLike | None = None,
     end_velocity: ArrayLike | None = None,
     solver: Any = None,
-    max_steps: int = 64,
+    max_steps: int = 256,
     throw: bool = True,
 ) -> MinimalAcceleration:
     """Fit the interpolating rotation curve of least angular acceleration.
@@ -304,7 +308,7 @@ def fit_minimal_acceleration(
     - `start_velocity`, `end_velocity`: optional world-frame angular velocities
       (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
       (zero angular acceleration).
-    - `solver`: `None` (Newton with the banded solver), any optimistix root
+    - `solver`: `None` (Levenberg-Marquardt with the banded solver), any optimistix root
       finder (applied to `grad J`), minimiser (to `J`) or least-squares solver
       (to the residuals whose squares sum to `J`); or a jaxopt solver instance
       built with `fun=None` / `residual_fun=None` (e.g. `jaxopt.LBFGS(fun=None)`,

@@ -1,0 +1,221 @@
+"""The minimal-acceleration fit: exact answers, optimality, C2, robustness, gradients."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxopt
+import numpy as np
+import optimistix as optx
+import pytest
+from scipy.spatial.transform import Rotation as R
+from scipy.spatial.transform import RotationSpline
+
+import quatjax as qj
+from quatjax import splines as qs
+
+from .test_splines import walk
+
+Z_ANGLES = np.array([0.0, 1.0, 0.5, 2.0])
+Z_TIMES = np.arange(4.0)
+
+
+def z_keys(angles):
+    return np.asarray(qj.from_rotvec(np.stack([0 * angles, 0 * angles, angles], -1)))
+
+
+def test_coaxial_natural_is_the_scalar_cubic_spline():
+    c = qs.fit_minimal_acceleration(Z_TIMES, z_keys(Z_ANGLES))
+    np.testing.assert_allclose(qs.energy(c), 62 / 5, rtol=1e-10)
+
+
+def test_coaxial_clamped():
+    c = qs.fit_minimal_acceleration(
+        Z_TIMES,
+        z_keys(Z_ANGLES),
+        start_velocity=np.array([0.0, 0, 1.0]),
+        end_velocity=np.array([0.0, 0, 1.5]),
+    )
+    np.testing.assert_allclose(qs.energy(c), 223 / 15, rtol=1e-10)
+    np.testing.assert_allclose(c.angular_velocity(0.0), [0, 0, 1.0], atol=1e-10)
+    np.testing.assert_allclose(c.angular_velocity(3.0), [0, 0, 1.5], atol=1e-10)
+
+
+def test_rest_to_rest_quarter_turn():
+    keys = np.asarray(qj.from_rotvec(np.array([[0.0, 0, 0], [np.pi / 2, 0, 0]])))
+    c = qs.fit_minimal_acceleration(
+        np.array([0.0, 1.0]), keys, start_velocity=np.zeros(3), end_velocity=np.zeros(3)
+    )
+    np.testing.assert_allclose(qs.energy(c), 3 * np.pi**2, rtol=1e-10)
+
+
+@pytest.mark.parametrize("step", [30, 90, 150, 175])
+def test_interpolates_is_c2_and_beats_scipy(step):
+    times, keys = walk(12, step, seed=step)
+    flips = np.where(np.arange(12) % 3 == 0, -1.0, 1.0)[:, None]
+    c = qs.fit_minimal_acceleration(times, keys * flips)
+    np.testing.assert_allclose(qj.distance(c(times), keys), 0.0, atol=1e-12)
+    knots = times[1:-1]
+    t = np.linspace(times[0], times[-1], 4001)
+    amax = np.abs(np.asarray(c.angular_acceleration(t))).max()
+    for f in (c.angular_velocity, c.angular_acceleration):
+        jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
+        assert jump < 1e-6 * amax, (f.__name__, jump, amax)
+    # natural ends
+    np.testing.assert_allclose(c.angular_acceleration(times[[0, -1]]), 0.0, atol=1e-8 * amax)
+    # continuous on S^3, no flips
+    q = np.asarray(c(t))
+    assert np.linalg.norm(np.diff(q, axis=0), axis=-1).max() < 0.05
+    # lower energy than SciPy's RotationSpline on the same keys
+    sp = RotationSpline(times, R.from_quat(keys, scalar_first=True))
+    tt = np.linspace(times[0], times[-1], 200001)
+    a = sp(tt, 2)
+    j_scipy = np.trapezoid(np.sum(a * a, -1), tt)
+    assert float(qs.energy(c)) < j_scipy
+
+
+def test_energy_is_stationary_under_perturbations():
+    """Optimality: perturbing the fitted unknowns (keeping interpolation and C2) raises J."""
+    from quatjax.splines import _minimal as m
+
+    times, keys = walk(8, 90, seed=3)
+    c = qs.fit_minimal_acceleration(times, keys)
+    j0 = float(qs.energy(c))
+    rng = np.random.default_rng(0)
+    keys_u = np.asarray(c.keys)
+    n = len(times)
+    mask = np.zeros((n, m.BLOCK), bool)
+    mask[-1, 6:] = True
+    mask[[0, -1], 3:6] = True
+    problem = m._Problem(
+        jnp.asarray(times), jnp.asarray(keys_u), jnp.asarray(mask), jnp.zeros((n, m.BLOCK))
+    )
+    x = np.zeros((n, m.BLOCK))
+    x[:, 0:3], x[:, 3:6] = c.velocities, c.accelerations
+    # re-solve from the fitted rates to recover the bubbles; the objective there is J/2
+    x = np.asarray(m._solve(problem, jnp.asarray(x), None, 256, True)[0])
+    obj0 = float(problem.objective(x))
+    np.testing.assert_allclose(2 * obj0, j0, rtol=1e-6)
+    for _ in range(5):
+        d = rng.normal(size=x.shape) * ~mask
+        for eps in [1e-3, 1e-2]:
+            assert float(problem.objective(x + eps * d)) > obj0
+
+
+def test_euler_lagrange_residual_is_small():
+    times, keys = walk(10, 60, seed=4, uniform=True)
+    c = qs.fit_minimal_acceleration(times, keys)
+    t = np.linspace(times[0], times[-1], 2000)
+    res = np.abs(np.asarray(c.euler_lagrange_residual(t))).max()
+    amax = np.abs(np.asarray(c.angular_acceleration(t))).max()
+    # the polynomial representation is not the exact Riemannian cubic, but close
+    assert res < 0.5 * amax, (res, amax)
+    # on coaxial keys it is exact: the scalar cubic has zero third derivative jumps
+    cz = qs.fit_minimal_acceleration(Z_TIMES, z_keys(Z_ANGLES))
+    tz = np.linspace(0.05, 2.95, 50)
+    # (to the solver tolerance: a third derivative amplifies the 1e-9 stopping error)
+    np.testing.assert_allclose(cz.euler_lagrange_residual(tz), 0.0, atol=1e-4)
+
+
+def test_two_keys():
+    keys = np.asarray(qj.from_rotvec(np.array([[0.0, 0, 0], [0, 1.0, 0]])))
+    c = qs.fit_minimal_acceleration(np.array([0.0, 2.0]), keys)
+    # natural ends with two keys: the constant-velocity slerp, J = 0
+    assert float(qs.energy(c)) < 1e-20
+    np.testing.assert_allclose(c(1.0), qj.slerp(keys[0], keys[1], 0.5), atol=1e-12)
+
+
+def test_float32():
+    times, keys = walk(8, 60, seed=5)
+    c = qs.fit_minimal_acceleration(jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32))
+    assert c.coefficients.dtype == jnp.float32
+    np.testing.assert_allclose(
+        qj.distance(c(jnp.asarray(times, jnp.float32)), jnp.asarray(keys, jnp.float32)),
+        0.0,
+        atol=1e-5,
+    )
+    c64 = qs.fit_minimal_acceleration(times, keys)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(c64)), rtol=1e-3)
+
+
+def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
+    times, keys = walk(6, 60, seed=6)
+    ref = qs.fit_minimal_acceleration(times, keys)
+    t = np.linspace(times[0], times[-1], 50)
+    lm = qs.fit_minimal_acceleration(
+        times, keys, solver=jaxopt.LevenbergMarquardt(residual_fun=None, tol=1e-12), max_steps=200
+    )
+    np.testing.assert_allclose(lm(t), ref(t), atol=1e-8)
+    gn = qs.fit_minimal_acceleration(
+        times, keys, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10), max_steps=200
+    )
+    np.testing.assert_allclose(gn(t), ref(t), atol=1e-8)
+    lbfgs = qs.fit_minimal_acceleration(
+        times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=5000
+    )
+    np.testing.assert_allclose(lbfgs(t), ref(t), atol=1e-6)
+
+
+def test_vmap_and_filter_jit():
+    batch = [walk(6, 80, seed=s) for s in range(4)]
+    times = np.stack([b[0] for b in batch])
+    keys = np.stack([b[1] for b in batch])
+    t = np.linspace(1.0, 3.0, 9)
+    out = jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(t))(times, keys)
+    for i in range(4):
+        np.testing.assert_allclose(
+            out[i], qs.fit_minimal_acceleration(times[i], keys[i])(t), atol=1e-10
+        )
+    c = eqx.filter_jit(qs.fit_minimal_acceleration)(times[0], keys[0])
+    np.testing.assert_allclose(c(t), out[0], atol=1e-10)
+
+
+def test_gradients_by_implicit_differentiation_match_differences():
+    times, keys = walk(5, 70, seed=7)
+    w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
+
+    def sample(k, tm, v0):
+        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0)
+        return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
+
+    v0 = jnp.asarray([0.1, 0.2, -0.3])
+    gk, gt, gv = jax.grad(sample, argnums=(0, 1, 2))(jnp.asarray(keys), jnp.asarray(times), v0)
+    h = 1e-6
+    e = np.zeros_like(keys)
+    e[2, 1] = h
+    fd = (sample(keys + e, times, v0) - sample(keys - e, times, v0)) / (2 * h)
+    np.testing.assert_allclose(gk[2, 1], fd, rtol=1e-5, atol=1e-7)
+    e = np.zeros_like(times)
+    e[2] = h
+    fd = (sample(keys, times + e, v0) - sample(keys, times - e, v0)) / (2 * h)
+    np.testing.assert_allclose(gt[2], fd, rtol=1e-5, atol=1e-7)
+    e = np.zeros(3)
+    e[0] = h
+    fd = (sample(keys, times, v0 + e) - sample(keys, times, v0 - e)) / (2 * h)
+    np.testing.assert_allclose(gv[0], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="at least 2 keys"):
+        qs.fit_minimal_acceleration(np.zeros(1), np.ones((1, 4)))
+    with pytest.raises(ValueError, match="same length"):
+        qs.fit_minimal_acceleration(np.arange(3.0), np.ones((4, 4)))
+    with pytest.raises(ValueError, match=r"`start_velocity` must have shape \(3,\)"):
+        qs.fit_minimal_acceleration(np.arange(3.0), np.ones((3, 4)), start_velocity=np.ones(2))
+    with pytest.raises(Exception, match="strictly increasing"):
+        qs.fit_minimal_acceleration(np.array([0.0, 0.0, 1.0]), np.ones((3, 4)))
+    with pytest.raises(Exception, match="must be finite"):
+        qs.fit_minimal_acceleration(
+            np.arange(3.0), np.array([[1.0, 0, 0, 0]] * 2 + [[np.nan, 0, 0, 0]])
+        )
+    with pytest.raises(Exception, match="`end_velocity` must be finite"):
+        qs.fit_minimal_acceleration(
+            np.arange(3.0), np.ones((3, 4)), end_velocity=np.array([np.inf, 0, 0])
+        )
+    with pytest.raises(ValueError, match="`solver` must be"):
+        qs.fit_minimal_acceleration(np.arange(3.0), np.ones((3, 4)), solver="newton")
+    # a non-converged solve is reported, and raises with throw=True
+    times, keys = walk(6, 120, seed=8)
+    c = qs.fit_minimal_acceleration(times, keys, max_steps=1, throw=False)
+    assert c.result != optx.RESULTS.successful
+    with pytest.raises(Exception, match="maximum number of steps"):
+        qs.fit_minimal_acceleration(times, keys, max_steps=1)
