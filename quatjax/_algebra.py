@@ -1,10 +1,10 @@
 """Quaternion algebra: the Hamilton product, conjugate, inverse, norms.
 
 Streaming kernels (`multiply`, `conjugate`, `normalize`) work on the trailing
-axis with component arithmetic that XLA fuses into one loop. Rejected for
-`multiply`: `jnp.einsum` against the 4x4x4 structure tensor (jaxlie's choice)
-measured 3.1x slower at 10^6 elements on the CPU; `vmap` of a scalar product
-compiles to the same loop as this code but traces far more slowly.
+axis with component arithmetic that XLA fuses into one loop (no `vmap` of a
+scalar function). benchmarks/ops.py measures them against a jitted `a + b`:
+1.8x (multiply), 0.9x (conjugate), 1.1x (normalize) at 10^6 float64 elements
+on a 2-core CPU, where jaxlie's vmapped compose measured 12.9x.
 """
 
 from __future__ import annotations
