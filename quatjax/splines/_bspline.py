@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._algebra import _mul
+from .._algebra import _conj, _mul
 from .._expmap import _exp_pure
 from ._classic import _rel_log
 from ._curve import AbstractCurve, check_times_keys, unflip
@@ -75,15 +75,11 @@ def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
     """
     knots, control = check_times_keys(knots, control, names=("knots", "control"))
     control = unflip(control)
-    first = _mul(control[0], _mul(_conj4(control[1]), control[0]))
-    last = _mul(control[-1], _mul(_conj4(control[-2]), control[-1]))
+    first = _mul(control[0], _mul(_conj(control[1]), control[0]))
+    last = _mul(control[-1], _mul(_conj(control[-2]), control[-1]))
     padded = jnp.concatenate([first[None], control, last[None]], axis=0)
     h0, h1 = knots[1] - knots[0], knots[-1] - knots[-2]
     k = jnp.arange(1, 4, dtype=knots.dtype)
     knot_vector = jnp.concatenate([knots[0] - h0 * k[::-1], knots, knots[-1] + h1 * k])
     steps = _rel_log(padded[:-1], padded[1:])
     return BSpline(knots, control, padded, steps, knot_vector)
-
-
-def _conj4(q: Array) -> Array:
-    return q * jnp.asarray([1, -1, -1, -1], dtype=q.dtype)
