@@ -124,10 +124,6 @@ def test_two_keys():
     np.testing.assert_allclose(c(1.0), qj.slerp(keys[0], keys[1], 0.5), atol=1e-12)
 
 
-@pytest.mark.xfail(
-    reason="fails since the default solver became Levenberg-Marquardt; under investigation",
-    strict=False,
-)
 def test_float32():
     times, keys = walk(8, 60, seed=5)
     c = qs.fit_minimal_acceleration(jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32))
@@ -141,10 +137,6 @@ def test_float32():
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(c64)), rtol=1e-3)
 
 
-@pytest.mark.xfail(
-    reason="fails since the default solver became Levenberg-Marquardt; under investigation",
-    strict=False,
-)
 def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
     times, keys = walk(6, 60, seed=6)
     ref = qs.fit_minimal_acceleration(times, keys)
@@ -163,10 +155,6 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
     np.testing.assert_allclose(lbfgs(t), ref(t), atol=1e-6)
 
 
-@pytest.mark.xfail(
-    reason="fails since the default solver became Levenberg-Marquardt; under investigation",
-    strict=False,
-)
 def test_vmap_and_filter_jit():
     batch = [walk(6, 80, seed=s) for s in range(4)]
     times = np.stack([b[0] for b in batch])
@@ -181,33 +169,31 @@ def test_vmap_and_filter_jit():
     np.testing.assert_allclose(c(t), out[0], atol=1e-10)
 
 
-@pytest.mark.xfail(
-    reason="fails since the default solver became Levenberg-Marquardt; under investigation",
-    strict=False,
-)
 def test_gradients_by_implicit_differentiation_match_differences():
+    """Directional derivatives along random directions in keys, times and start velocity."""
     times, keys = walk(5, 70, seed=7)
     w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
+    # a tight solve, so that the differences measure the derivative, not the tolerance
+    solver = optx.LevenbergMarquardt(
+        rtol=1e-13, atol=1e-13, linear_solver=qs.BlockTridiagonalNormal()
+    )
 
+    @jax.jit
     def sample(k, tm, v0):
-        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0)
+        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0, solver=solver)
         return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
 
     v0 = jnp.asarray([0.1, 0.2, -0.3])
-    gk, gt, gv = jax.grad(sample, argnums=(0, 1, 2))(jnp.asarray(keys), jnp.asarray(times), v0)
-    h = 1e-6
-    e = np.zeros_like(keys)
-    e[2, 1] = h
-    fd = (sample(keys + e, times, v0) - sample(keys - e, times, v0)) / (2 * h)
-    np.testing.assert_allclose(gk[2, 1], fd, rtol=1e-5, atol=1e-7)
-    e = np.zeros_like(times)
-    e[2] = h
-    fd = (sample(keys, times + e, v0) - sample(keys, times - e, v0)) / (2 * h)
-    np.testing.assert_allclose(gt[2], fd, rtol=1e-5, atol=1e-7)
-    e = np.zeros(3)
-    e[0] = h
-    fd = (sample(keys, times, v0 + e) - sample(keys, times, v0 - e)) / (2 * h)
-    np.testing.assert_allclose(gv[0], fd, rtol=1e-5, atol=1e-7)
+    args = (jnp.asarray(keys), jnp.asarray(times), v0)
+    grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
+    rng = np.random.default_rng(0)
+    h = 1e-5
+    for i in range(3):
+        d = rng.normal(size=args[i].shape)
+        plus = [a + h * d if j == i else a for j, a in enumerate(args)]
+        minus = [a - h * d if j == i else a for j, a in enumerate(args)]
+        fd = (sample(*plus) - sample(*minus)) / (2 * h)
+        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-6, atol=1e-9)
 
 
 def test_bad_input():

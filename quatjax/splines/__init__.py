@@ -6,6 +6,8 @@ curve of least angular acceleration (C2), found with optimistix. `energy(curve)`
 is the integral of the squared angular acceleration.
 """
 
+from ._banded import BlockTridiagonal as BlockTridiagonal
+from ._banded import BlockTridiagonalNormal as BlockTridiagonalNormal
 from ._bspline import BSpline as BSpline
 from ._bspline import bspline as bspline
 from ._classic import CatmullRom as CatmullRom
@@ -17,4 +19,5 @@ from ._classic import squad as squad
 from ._curve import AbstractCurve as AbstractCurve
 from ._curve import energy as energy
 from ._minimal import MinimalAcceleration as MinimalAcceleration
+from ._minimal import default_solver as default_solver
 from ._minimal import fit_minimal_acceleration as fit_minimal_acceleration

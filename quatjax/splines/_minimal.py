@@ -52,13 +52,14 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from .._algebra import _conj, _mul, _norm2
+from .._algebra import _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
 from ._banded import BlockTridiagonal, BlockTridiagonalNormal
 from ._classic import _key_tangents, _rel_log
 from ._curve import AbstractCurve, check_times_keys, gauss_legendre, unflip
+from ._so3 import body_rates, right_jacobian_solve
 
 N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
@@ -112,46 +113,17 @@ def _exp_rv(r: Array) -> Array:
     return _exp_pure(0.5 * r)
 
 
-def _body_rates(r: Array, dr: Array, ddr: Array) -> tuple[Array, Array]:
-    """Body angular velocity and acceleration of `s -> Exp(r + s dr + s^2 ddr / 2)` at 0."""
-
-    def q_of(s):
-        s3 = s[..., None]
-        return _exp_rv(r + s3 * dr + 0.5 * s3 * s3 * ddr)
-
-    def first(s):
-        return jax.jvp(q_of, (s,), (jnp.ones_like(s),))
-
-    zero = jnp.zeros(r.shape[:-1], r.dtype)
-    (q, dq), (_, ddq) = jax.jvp(first, (zero,), (jnp.ones_like(zero),))
-    omega = 2.0 * _mul(_conj(q), dq)[..., 1:]
-    alpha = 2.0 * (_mul(_conj(dq), dq) + _mul(_conj(q), ddq))[..., 1:]
-    return omega, alpha
-
-
-def _right_jacobian(r: Array) -> Array:
-    """`J_r(r)` `(..., 3, 3)`: body angular velocity per unit rate of the rotation vector."""
-    eye = jnp.eye(3, dtype=r.dtype)
-    zero = jnp.zeros_like(r)
-
-    def col(e):
-        return _body_rates(r, jnp.broadcast_to(e, r.shape), zero)[0]
-
-    return jnp.stack([col(eye[k]) for k in range(3)], axis=-1)
-
-
 def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> Array:
     """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment.
 
-    `left`, `right`: the `(BLOCK,)` unknowns at the segment's two keys; the
-    bubbles of the segment are `left[6:]`.
+    `left`: the `(BLOCK,)` unknowns at the segment's first key (its bubbles are
+    `left[6:]`); `right`: the first 6 unknowns (`omega`, `alpha`) at its last key.
     """
     w0, a0, bubbles = left[..., 0:3], left[..., 3:6], left[..., 6:]
     w1, a1 = right[..., 0:3], right[..., 3:6]
-    jr = _right_jacobian(delta)
-    rdot1 = jnp.linalg.solve(jr, w1[..., None])[..., 0]  # dr/dt at the right end
-    _, curv = _body_rates(delta, rdot1, jnp.zeros_like(delta))
-    rddot1 = jnp.linalg.solve(jr, (a1 - curv)[..., None])[..., 0]
+    rdot1 = right_jacobian_solve(delta, w1)  # dr/dt at the right end
+    _, curv = body_rates(delta, rdot1, jnp.zeros_like(delta))
+    rddot1 = right_jacobian_solve(delta, a1 - curv)
     hh = h[..., None]
     data = [
         jnp.zeros_like(delta),
@@ -170,7 +142,47 @@ def _segment_alpha(coeffs: Array, h: Array, u: Array) -> Array:
     """Body angular acceleration at local parameters `u` of segments with `coeffs`."""
     r, dr, ddr = _poly(coeffs, u)
     hh = h[..., None]
-    return _body_rates(r, dr / hh, ddr / (hh * hh))[1]
+    return body_rates(r, dr / hh, ddr / (hh * hh))[1]
+
+
+# Layout of one segment's inputs `z`: the first key's unknowns, the last key's
+# omega and alpha, the relative rotation vector and the interval.
+_Z_LEFT = slice(0, BLOCK)
+_Z_RIGHT = slice(BLOCK, BLOCK + 6)
+_Z_DELTA = slice(BLOCK + 6, BLOCK + 9)
+_Z_SIZE = BLOCK + 10
+
+
+def _one_segment(z: Array) -> Array:
+    """Weighted residuals `sqrt(h w_g) alpha(u_g)` `(QUAD_ORDER * 3,)` of one segment."""
+    nodes, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+    h = z[-1]
+    c = _segment_coefficients(z[_Z_DELTA], h, z[_Z_LEFT], z[_Z_RIGHT])
+    alpha = _segment_alpha(c, h, nodes)
+    return (jnp.sqrt(h * weights)[:, None] * alpha).reshape(-1)
+
+
+@jax.custom_jvp
+def _segments(z: Array) -> Array:
+    """`_one_segment` over `(n-1, _Z_SIZE)` inputs, with a block-sparse derivative.
+
+    The custom JVP computes each segment's small `(36, 22)` Jacobian once (forward
+    mode, vmapped) and applies it to the tangents. Under `jax.linearize`, as
+    optimistix's least-squares solvers use it, the Jacobians are computed once per
+    step and every Jacobian-vector product (the banded solver probes 36 of them,
+    plus their transposes) is a small batched matmul. Differentiating the
+    residuals as one function instead re-ran the nonlinear segment code in every
+    product: 0.65 s per step at 1000 keys against ~0.05 s.
+    """
+    return jax.vmap(_one_segment)(z)
+
+
+@_segments.defjvp
+def _segments_jvp(primals, tangents):
+    (z,), (dz,) = primals, tangents
+    out = jax.vmap(_one_segment)(z)
+    jac = jax.vmap(jax.jacfwd(_one_segment))(z)
+    return out, jnp.einsum("nrk,nk->nr", jac, dz)
 
 
 class _Problem(eqx.Module):
@@ -189,17 +201,15 @@ class _Problem(eqx.Module):
     def coefficients(self, x: Array) -> Array:
         x = self.effective(x)
         h = jnp.diff(self.times)
-        return _segment_coefficients(self.deltas, h, x[:-1], x[1:])
+        return _segment_coefficients(self.deltas, h, x[:-1], x[1:, :6])
 
     def residuals(self, x: Array) -> Array:
         """`sqrt(h w_g) alpha(u_g)` per segment and node, and `x - fixed` where fixed."""
-        nodes, weights = gauss_legendre(QUAD_ORDER, x.dtype)
         h = jnp.diff(self.times)
-        c = self.coefficients(x)
-        alpha = jax.vmap(lambda ci, hi: _segment_alpha(ci, hi, nodes))(c, h)
-        scale = jnp.sqrt(h[:, None, None] * weights[None, :, None])
+        xe = self.effective(x)
+        z = jnp.concatenate([xe[:-1], xe[1:, :6], self.deltas, h[:, None]], axis=-1)
         pin = jnp.where(self.mask, x - self.fixed, 0.0)
-        return jnp.concatenate([(scale * alpha).reshape(-1), pin.reshape(-1)])
+        return jnp.concatenate([_segments(z).reshape(-1), pin.reshape(-1)])
 
     def objective(self, x: Array) -> Array:
         res = self.residuals(x)
@@ -276,12 +286,22 @@ def _end_velocity(v, name: str, q: Array, dtype) -> Array | None:
 
 
 def default_solver(dtype) -> optx.LevenbergMarquardt:
+    """The solver `fit_minimal_acceleration` uses for keys of `dtype`.
+
+    `optimistix.LevenbergMarquardt` with the banded normal-equations solver
+    `BlockTridiagonalNormal`; build your own the same way to change tolerances
+    (a dense linear solver would make each step O(n^3)).
+    """
     # Levenberg-Marquardt on the residuals whose squares sum to J, each step a banded
     # normal-equations solve. Rejected: plain Newton on grad J = 0 with the same
     # banded solver (quadratic, 5 steps at 90-degree steps) diverged from the
     # Catmull-Rom start at 150-degree steps (J grew to 3e17); the trust region of
     # LM makes every step a descent step.
-    tol = 1e-9 if dtype == jnp.float64 else 1e-5
+    # Tolerances on the step and the energy change: J converges quadratically, so
+    # at 1e-8 (16 steps on 100 keys at 60 degrees) J is already at machine
+    # precision (measured: equal to the 1e-13 solution to 4e-16 relative from 1e-4
+    # on), and the unknowns are within ~1e-8 of the limit.
+    tol = 1e-8 if dtype == jnp.float64 else 1e-4
     return optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=BlockTridiagonalNormal())
 
 
@@ -367,16 +387,22 @@ def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
     module = type(solver).__module__ or ""
     if module.startswith("jaxopt"):
         return _solve_jaxopt(problem, y0, solver, max_steps, throw)
-    banded = BlockTridiagonal()
+    solver = _trust_region_in_dtype(solver)
+    # Gradients by the implicit function theorem on grad J = 0, whose Jacobian (the
+    # Hessian of J) is block tridiagonal: the dense default would be O(n^3).
+    adjoint = optx.ImplicitAdjoint(linear_solver=BlockTridiagonal())
     if isinstance(solver, optx.AbstractRootFinder):
-        adjoint = optx.ImplicitAdjoint(linear_solver=banded)
         sol = optx.root_find(
             _gradient, solver, y0, problem, max_steps=max_steps, throw=throw, adjoint=adjoint
         )
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
-        sol = optx.least_squares(_residuals, solver, y0, problem, max_steps=max_steps, throw=throw)
+        sol = optx.least_squares(
+            _residuals, solver, y0, problem, max_steps=max_steps, throw=throw, adjoint=adjoint
+        )
     elif isinstance(solver, optx.AbstractMinimiser):
-        sol = optx.minimise(_objective, solver, y0, problem, max_steps=max_steps, throw=throw)
+        sol = optx.minimise(
+            _objective, solver, y0, problem, max_steps=max_steps, throw=throw, adjoint=adjoint
+        )
     else:
         raise ValueError(
             "`solver` must be an optimistix root finder, minimiser or least-squares solver, "
@@ -385,15 +411,50 @@ def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
     return sol.value, sol.result, dict(sol.stats)
 
 
+class _TrustRegion(optx.ClassicalTrustRegion):
+    """`optimistix.ClassicalTrustRegion` whose step size has the dtype of `y`.
+
+    The original starts from `jnp.array(1.0)`, float64 once x64 is enabled, which
+    turns the damped operator of a float32 Levenberg-Marquardt solve into float64
+    and lineax then rejects the float32 right-hand side.
+    """
+
+    def init(self, y, f_info_struct):
+        state = super().init(y, f_info_struct)
+        dtype = jax.tree_util.tree_leaves(y)[0].dtype
+        return eqx.tree_at(lambda s: s.step_size, state, state.step_size.astype(dtype))
+
+
+def _trust_region_in_dtype(solver):
+    search = getattr(solver, "search", None)
+    if type(search) is optx.ClassicalTrustRegion:
+        fields = {f.name: getattr(search, f.name) for f in dataclasses.fields(search)}
+        solver = eqx.tree_at(lambda s: s.search, solver, _TrustRegion(**fields))
+    return solver
+
+
 def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
+    # jaxopt's least-squares solvers want flat parameter vectors.
+    shape = y0.shape
+
+    def residuals(flat, problem):
+        return problem.residuals(flat.reshape(shape))
+
+    def objective(flat, problem):
+        return problem.objective(flat.reshape(shape))
+
     fields = {f.name for f in dataclasses.fields(solver)}
     if "residual_fun" in fields:
-        solver = dataclasses.replace(solver, residual_fun=_residuals, maxiter=max_steps)
+        solver = dataclasses.replace(solver, residual_fun=residuals, maxiter=max_steps)
     elif "fun" in fields:
-        solver = dataclasses.replace(solver, fun=_objective, maxiter=max_steps)
+        solver = dataclasses.replace(solver, fun=objective, maxiter=max_steps)
     else:
         raise ValueError(f"Unsupported jaxopt solver {type(solver).__name__}.")
-    x, state = solver.run(y0, problem)
+    # jaxopt's own code mixes bools and floats (levenberg_marquardt.py, the gain-ratio
+    # update), which a user's strict dtype promotion would reject.
+    with jax.numpy_dtype_promotion("standard"):
+        x, state = solver.run(y0.reshape(-1), problem)
+    x = x.reshape(shape)
     grad = _gradient(x, problem)
     tol = 1e-6 if y0.dtype == jnp.float64 else 1e-3
     ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(problem.objective(x)))
