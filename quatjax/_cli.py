@@ -1,0 +1,286 @@
+"""The `quatjax` command: `quatjax fit [KEYFRAMES] [--method ...] [--rate HZ] [--out FILE] [--plot FILE]`.
+
+Input is read and checked (NumPy only) before JAX starts, so a bad file is
+reported at once with exit status 2 and nothing is written. Outputs are written
+to a temporary file in the target folder and renamed into place, so an
+interrupted run never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from .io import KeyframeError, example_path, read_keyframes
+
+METHODS = ("minimal", "squad", "catmull-rom", "slerp")
+_EXIT_BAD_INPUT = 2
+
+
+class _Progress:
+    """A progress bar on stderr: redrawn in place on a terminal, one line per update in a log."""
+
+    def __init__(self, total: int, label: str, enabled: bool):
+        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
+        self.start = time.perf_counter()
+        self._draw()
+
+    def _draw(self):
+        if not self.enabled:
+            return
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        elapsed = time.perf_counter() - self.start
+        bar = "#" * filled + "-" * (width - filled)
+        text = f"{self.label} [{bar}] {self.done}/{self.total} {elapsed:5.1f}s"
+        if sys.stderr.isatty():  # redraw in place
+            end = "\n" if self.done >= self.total else ""
+            sys.stderr.write(f"\r{text}{end}")
+        else:  # a log file: one line per update
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+    def update(self, n: int = 1):
+        self.done = min(self.done + n, self.total)
+        self._draw()
+
+
+def _atomic_write(path: str, write) -> None:
+    """Call `write(tmp_path)`, then rename the temporary file onto `path`."""
+    folder = os.path.dirname(os.path.abspath(path))
+    suffix = os.path.splitext(path)[1]
+    fd, tmp = tempfile.mkstemp(prefix=".quatjax-", suffix=suffix, dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would differ from a plain open()
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _fail(message: str) -> int:
+    print(f"quatjax fit: error: {message}", file=sys.stderr)
+    return _EXIT_BAD_INPUT
+
+
+def _check_output(path: str | None, what: str) -> str | None:
+    if path is None:
+        return None
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return f"{what} {path}: folder {folder} does not exist"
+    if os.path.isdir(path):
+        return f"{what} {path}: is a directory"
+    return None
+
+
+def _fit_all(times, keys, method: str, progress: bool):
+    """Curves for every row of `keys` `(joints, n, 4)`: batches of equal-length fits, vmapped."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from . import splines as qs
+
+    build = {
+        "minimal": qs.fit_minimal_acceleration,
+        "squad": qs.squad,
+        "catmull-rom": qs.catmull_rom,
+        "slerp": qs.piecewise_slerp,
+    }[method]
+    def fit_one(t, k):
+        c = build(t, k)
+        # solver statistics hold Python ints, which a batch of curves cannot stack
+        return eqx.tree_at(lambda c: c.stats, c, {}) if hasattr(c, "stats") else c
+
+    n_curves = keys.shape[0]
+    if n_curves == 1:  # no vmap: a smaller program to compile
+        c = eqx.filter_jit(fit_one)(jnp.asarray(times), jnp.asarray(keys[0]))
+        return jax.tree_util.tree_map(lambda leaf: leaf[None], c)
+    batch = min(n_curves, 8)
+    fit = eqx.filter_jit(jax.vmap(fit_one, in_axes=(None, 0)))
+    bar = _Progress(n_curves, f"fitting {n_curves} curve(s)", progress and n_curves > 1)
+    t = jnp.asarray(times)
+    curves = []
+    for start in range(0, n_curves, batch):
+        chunk = keys[start : start + batch]
+        real = chunk.shape[0]
+        if real < batch:  # pad with copies so every batch has one compiled shape
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - real, 0)])
+        c = fit(t, jnp.asarray(chunk))
+        jax.block_until_ready(c.keys)
+        curves.append(jax.tree_util.tree_map(lambda leaf, r=real: leaf[:r], c))
+        bar.update(real)
+    if len(curves) == 1:
+        return curves[0]
+    return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves), *curves)
+
+
+def _plot(path: str, t, q, w, times, keys, names, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
+    for k, (label, color) in enumerate(zip("wxyz", ("k", "C3", "C2", "C0"))):
+        ax0.plot(t, q[0, :, k], color=color, label=label)
+        ax0.plot(times, keys[0, :, k], "o", color=color, ms=3)
+    ax0.set_ylabel("quaternion")
+    ax0.set_title(title if len(names) == 1 else f"{title}: orientation of {names[0]}")
+    ax0.legend(loc="upper right", ncol=4, fontsize=8)
+    speed = np.linalg.norm(w, axis=-1)
+    if len(names) == 1:
+        for k, (label, color) in enumerate(zip(("wx", "wy", "wz"), ("C3", "C2", "C0"))):
+            ax1.plot(t, w[0, :, k], color=color, label=label)
+        ax1.plot(t, speed[0], color="k", label="|w|")
+        ax1.legend(loc="upper right", ncol=4, fontsize=8)
+        ax1.set_ylabel("angular velocity (rad/s)")
+    else:
+        for j in range(len(names)):
+            ax1.plot(t, speed[j], lw=0.8)
+        ax1.set_ylabel(f"|angular velocity| of {len(names)} joints (rad/s)")
+    ax1.set_xlabel("t (s)")
+    fig.savefig(path, dpi=120, format="png")
+    plt.close(fig)
+
+
+def _write_csv(path: str, t, q, w, names):
+    multi = len(names) > 1
+    header = ("joint," if multi else "") + "t,w,x,y,z,wx,wy,wz"
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(header + "\n")
+        for j, name in enumerate(names):
+            block = np.concatenate([t[:, None], q[j], w[j]], axis=1)
+            prefix = f"{name}," if multi else ""
+            for row in block:
+                f.write(prefix + ",".join(f"{v:.12g}" for v in row) + "\n")
+
+
+def fit_command(args: argparse.Namespace) -> int:
+    source = args.keyframes or example_path("example.csv")
+    if args.rate is not None and not (np.isfinite(args.rate) and args.rate > 0):
+        return _fail(f"--rate must be a positive number of samples per second, got {args.rate}")
+    try:
+        times, keys, names = read_keyframes(source, args.joint)
+    except KeyframeError as err:
+        return _fail(str(err))
+    stem = os.path.splitext(os.path.basename(source))[0]
+    out = args.out if args.out is not None else f"{stem}_fit.csv"
+    plot = args.plot if args.plot is not None else f"{stem}_fit.png"
+    if args.no_plot:
+        plot = None
+    for path, what in ((out, "--out"), (plot, "--plot")):
+        problem = _check_output(path, what)
+        if problem:
+            return _fail(problem)
+    if plot is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            if args.plot is not None:
+                return _fail("--plot needs matplotlib: pip install 'quatjax[cli]'")
+            print("(matplotlib is not installed: no plot; pip install 'quatjax[cli]')")
+            plot = None
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from . import splines as qs
+
+    t0 = time.perf_counter()
+    curves = _fit_all(times, keys, args.method, not args.quiet)
+    rate = args.rate if args.rate is not None else (100.0 if len(times) < 100 else None)
+    if rate is None:  # dense key sets (motion capture): sample at the key rate
+        rate = (len(times) - 1) / (times[-1] - times[0])
+    count = int(np.floor((times[-1] - times[0]) * rate + 1e-9)) + 1
+    t = times[0] + np.arange(count) / rate
+    tj = jnp.asarray(t)
+    q = np.asarray(jax.vmap(lambda c: c(tj))(curves))
+    w = np.asarray(jax.vmap(lambda c: c.angular_velocity(tj))(curves))
+    energy = np.asarray(jax.vmap(qs.energy)(curves))
+    elapsed = time.perf_counter() - t0
+
+    _atomic_write(out, lambda p: _write_csv(p, t, q, w, names))
+    if plot is not None:
+        title = f"{args.method} through {len(times)} keys of {os.path.basename(source)}"
+        _atomic_write(plot, lambda p: _plot(p, t, q, w, times, keys, names, title))
+
+    if not args.quiet:
+        speed = np.linalg.norm(w, axis=-1).max(axis=-1)
+        print(f"{os.path.basename(source)}: {len(names)} curve(s), {len(times)} keys each, "
+              f"{float(times[-1] - times[0]):.3g} s")  # fmt: skip
+        print(f"method: {args.method}")
+        if len(names) == 1:
+            print(f"energy J = {float(energy[0]):.6g} rad^2/s^3")
+            print(f"max angular speed = {float(speed[0]):.4g} rad/s")
+        else:
+            worst = int(np.argmax(energy))
+            print(f"energy J: total {float(energy.sum()):.6g}, largest {names[worst]} "
+                  f"{float(energy[worst]):.6g} rad^2/s^3")  # fmt: skip
+            print(f"max angular speed = {float(speed.max()):.4g} rad/s ({names[int(np.argmax(speed))]})")
+        print(f"time taken = {elapsed:.2f} s (including compilation)")
+        print(f"wrote {count} samples per curve at {rate:.4g} Hz to {out}")
+        if plot is not None:
+            print(f"wrote plot to {plot}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="quatjax", description="Differentiable rotations and rotation curves in JAX."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    fit = sub.add_parser(
+        "fit",
+        help="fit a curve through keyframes, write samples and a plot",
+        description=(
+            "Fit a rotation curve through keyframes and write its samples "
+            "(CSV t,w,x,y,z,wx,wy,wz; angular velocity in the world frame, rad/s) "
+            "and a PNG plot. With no KEYFRAMES, fits an example bundled with quatjax."
+        ),
+    )
+    fit.add_argument(
+        "keyframes",
+        nargs="?",
+        metavar="KEYFRAMES",
+        help="CSV with header t,w,x,y,z (or t,x,y,z,w), or a BVH motion-capture file",
+    )
+    fit.add_argument("--method", choices=METHODS, default="minimal", help="default: minimal")
+    fit.add_argument(
+        "--rate",
+        type=float,
+        metavar="HZ",
+        help="samples per second (default 100, or the key rate for 100 keys or more)",
+    )
+    fit.add_argument("--out", metavar="FILE", help="samples CSV (default: <input>_fit.csv)")
+    fit.add_argument("--plot", metavar="FILE", help="PNG plot (default: <input>_fit.png)")
+    fit.add_argument("--no-plot", action="store_true", help="do not draw the plot")
+    fit.add_argument("--joint", metavar="NAME", help="BVH only: fit this joint (default: every joint)")
+    fit.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return _EXIT_BAD_INPUT
+    return fit_command(args)
+
+
+def entry() -> None:
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""`quatjax fit` driven as a subprocess: the bundled example, CSV and BVH input, errors."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation as R
+
+from quatjax import io
+
+
+def run(args, cwd):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.run(
+        [sys.executable, "-m", "quatjax", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+
+
+def read_samples(path):
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+    return header, np.loadtxt(
+        path, delimiter=",", skiprows=1, usecols=range(1, 9) if header[0] == "joint" else None
+    )
+
+
+def test_default_run_fits_the_bundled_example(tmp_path):
+    p = run(["fit"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    for word in ("8 keys", "energy J =", "max angular speed", "time taken"):
+        assert word in p.stdout
+    header, s = read_samples(tmp_path / "example_fit.csv")
+    assert header == ["t", "w", "x", "y", "z", "wx", "wy", "wz"]
+    assert s.shape == (501, 8)  # 5 s at 100 Hz
+    png = (tmp_path / "example_fit.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    # the samples pass through the keys
+    keys = io.read_csv(io.example_path())
+    rows = np.searchsorted(s[:, 0], keys.times - 1e-9)
+    dots = np.abs(np.sum(s[rows, 1:5] * keys.keys, axis=-1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-9)
+    # the printed energy is the curve's
+    j = float(p.stdout.split("energy J =")[1].split()[0])
+    assert 1.0 < j < 1e3
+    assert not [f for f in os.listdir(tmp_path) if f.startswith(".quatjax-")]
+
+
+def test_csv_xyzw_and_options(tmp_path):
+    rng = np.random.default_rng(1)
+    q = R.random(6, random_state=rng).as_quat()  # x, y, z, w
+    lines = ["t,x,y,z,w"] + [f"{0.4 * i},{a},{b},{c},{d}" for i, (a, b, c, d) in enumerate(q)]
+    (tmp_path / "k.csv").write_text("\n".join(lines) + "\n")
+    p = run(
+        ["fit", "k.csv", "--method", "squad", "--rate", "50", "--out", "o.csv", "--no-plot"],
+        tmp_path,
+    )
+    assert p.returncode == 0, p.stderr
+    _, s = read_samples(tmp_path / "o.csv")
+    assert s.shape == (101, 8)  # 2 s at 50 Hz
+    key = np.roll(q, 1, axis=-1)  # w, x, y, z
+    rows = np.round(np.arange(6) * 0.4 * 50).astype(int)
+    np.testing.assert_allclose(np.abs(np.sum(s[rows, 1:5] * key, -1)), 1.0, atol=1e-9)
+    assert not (tmp_path / "k_fit.png").exists()
+
+
+def test_bvh_one_joint_and_every_joint(tmp_path):
+    bvh = io.example_path("mocap/mixamo_clip.bvh")
+    clip = io.read_bvh(bvh)
+    p = run(
+        ["fit", bvh, "--joint", clip.joints[1], "--out", "one.csv", "--plot", "one.png"], tmp_path
+    )
+    assert p.returncode == 0, p.stderr
+    _, s = read_samples(tmp_path / "one.csv")
+    np.testing.assert_allclose(
+        np.abs(np.sum(s[0, 1:5] * clip.quaternions[0, 1], -1)), 1.0, atol=1e-9
+    )
+    p = run(["fit", bvh, "--method", "slerp", "--out", "all.csv", "--no-plot"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert f"{len(clip.joints)} curve(s)" in p.stdout
+    assert f"{len(clip.joints)}/{len(clip.joints)}" in p.stderr  # the progress bar finished
+    header, s = read_samples(tmp_path / "all.csv")
+    assert header[0] == "joint" and s.shape[0] % len(clip.joints) == 0
+
+
+CSV_ERRORS = {
+    "t,w,x,y,z\n0,1,0,0,0\n1,0.5,a,0,0\n": ("k.csv:3", "'a' is not a number"),
+    "t,w,x,y,z\n0,1,0,0,0\n1,0.5,0,0\n": ("k.csv:3", "expected 5 columns"),
+    "t,w,x,y,z\n0,1,0,0,0\n1,1,0,0,0\n1,1,0,0,0\n": ("k.csv:4", "repeated"),
+    "t,w,x,y,z\n0,1,0,0,0\n-1,1,0,0,0\n": ("k.csv:3", "decreasing"),
+    "t,w,x,y,z\n0,1,0,0,0\n1,0,0,0,0\n": ("k.csv:3", "zero quaternion"),
+    "time,w,x,y,z\n0,1,0,0,0\n1,1,0,0,0\n": ("k.csv:1", "expected t,w,x,y,z"),
+}
+
+
+@pytest.mark.parametrize("text", list(CSV_ERRORS))
+def test_bad_csv_exits_2_and_writes_nothing(tmp_path, text):
+    (tmp_path / "k.csv").write_text(text)
+    (tmp_path / "old.csv").write_text("keep me")
+    p = run(["fit", "k.csv", "--out", "old.csv"], tmp_path)
+    assert p.returncode == 2
+    for part in CSV_ERRORS[text]:
+        assert part in p.stderr, p.stderr
+    assert (tmp_path / "old.csv").read_text() == "keep me"
+    assert sorted(os.listdir(tmp_path)) == ["k.csv", "old.csv"]
+
+
+def test_other_errors_exit_2(tmp_path):
+    bvh = io.example_path("mocap/mocapbank_clip.bvh")
+    cases = [
+        (["fit", bvh, "--joint", "Tail"], "unknown joint 'Tail'"),
+        (["fit", "missing.csv"], "missing.csv: no such file"),
+        (["fit", "--rate", "-5"], "--rate must be a positive"),
+        (["fit", "--out", "no/such/folder/x.csv"], "does not exist"),
+        (["fit", "--method", "cubic"], "invalid choice"),
+    ]
+    for args, message in cases:
+        p = run(args, tmp_path)
+        assert p.returncode == 2, (args, p.stderr)
+        assert message in p.stderr, (args, p.stderr)
+    assert os.listdir(tmp_path) == []
