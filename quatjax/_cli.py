@@ -1,4 +1,6 @@
-"""The `quatjax` command: `quatjax fit [KEYFRAMES] [--method ...] [--rate HZ] [--out FILE] [--plot FILE]`.
+"""The `quatjax` command line.
+
+    quatjax fit [KEYFRAMES] [--method ...] [--rate HZ] [--out FILE] [--plot FILE]
 
 Input is read and checked (NumPy only) before JAX starts, so a bad file is
 reported at once with exit status 2 and nothing is written. Outputs are written
@@ -98,6 +100,7 @@ def _fit_all(times, keys, method: str, progress: bool):
         "catmull-rom": qs.catmull_rom,
         "slerp": qs.piecewise_slerp,
     }[method]
+
     def fit_one(t, k):
         c = build(t, k)
         # solver statistics hold Python ints, which a batch of curves cannot stack
@@ -133,7 +136,7 @@ def _plot(path: str, t, q, w, times, keys, names, title: str):
     import matplotlib.pyplot as plt
 
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, constrained_layout=True)
-    for k, (label, color) in enumerate(zip("wxyz", ("k", "C3", "C2", "C0"))):
+    for k, (label, color) in enumerate(zip("wxyz", ("k", "C3", "C2", "C0"), strict=True)):
         ax0.plot(t, q[0, :, k], color=color, label=label)
         ax0.plot(times, keys[0, :, k], "o", color=color, ms=3)
     ax0.set_ylabel("quaternion")
@@ -141,7 +144,9 @@ def _plot(path: str, t, q, w, times, keys, names, title: str):
     ax0.legend(loc="upper right", ncol=4, fontsize=8)
     speed = np.linalg.norm(w, axis=-1)
     if len(names) == 1:
-        for k, (label, color) in enumerate(zip(("wx", "wy", "wz"), ("C3", "C2", "C0"))):
+        for k, (label, color) in enumerate(
+            zip(("wx", "wy", "wz"), ("C3", "C2", "C0"), strict=True)
+        ):
             ax1.plot(t, w[0, :, k], color=color, label=label)
         ax1.plot(t, speed[0], color="k", label="|w|")
         ax1.legend(loc="upper right", ncol=4, fontsize=8)
@@ -230,7 +235,8 @@ def fit_command(args: argparse.Namespace) -> int:
             worst = int(np.argmax(energy))
             print(f"energy J: total {float(energy.sum()):.6g}, largest {names[worst]} "
                   f"{float(energy[worst]):.6g} rad^2/s^3")  # fmt: skip
-            print(f"max angular speed = {float(speed.max()):.4g} rad/s ({names[int(np.argmax(speed))]})")
+            fastest = names[int(np.argmax(speed))]
+            print(f"max angular speed = {float(speed.max()):.4g} rad/s ({fastest})")
         print(f"time taken = {elapsed:.2f} s (including compilation)")
         print(f"wrote {count} samples per curve at {rate:.4g} Hz to {out}")
         if plot is not None:
@@ -268,7 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--out", metavar="FILE", help="samples CSV (default: <input>_fit.csv)")
     fit.add_argument("--plot", metavar="FILE", help="PNG plot (default: <input>_fit.png)")
     fit.add_argument("--no-plot", action="store_true", help="do not draw the plot")
-    fit.add_argument("--joint", metavar="NAME", help="BVH only: fit this joint (default: every joint)")
+    fit.add_argument(
+        "--joint", metavar="NAME", help="BVH only: fit this joint (default: every joint)"
+    )
     fit.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return parser
 

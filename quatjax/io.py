@@ -141,7 +141,9 @@ def read_csv(path: str | os.PathLike) -> Keyframes:
     for line, text in rows[1:]:
         cells = text.split(",")
         if len(cells) != 5:
-            raise KeyframeError(path, line, f"expected 5 columns ({header.strip()}), got {len(cells)}")
+            raise KeyframeError(
+                path, line, f"expected 5 columns ({header.strip()}), got {len(cells)}"
+            )
         values = [_number(path, line, c, f"column {names[k]!r}") for k, c in enumerate(cells)]
         q = np.array([values[k] for k in order])
         norm = float(np.linalg.norm(q))
@@ -267,7 +269,11 @@ def read_bvh(path: str | os.PathLike) -> BVH:
         raise KeyframeError(path, None, f"at least 2 frames are needed, got {frames}")
     data = np.asarray(data)
     quats = np.stack(
-        [_euler_intrinsic(seq, data[:, cols]) for seq, cols in zip(sequences, columns)], axis=1
+        [
+            _euler_intrinsic(seq, data[:, cols])
+            for seq, cols in zip(sequences, columns, strict=True)
+        ],
+        axis=1,
     )
     return BVH(tuple(joints), tuple(sequences), quats, frame_time, os.fspath(path))
 

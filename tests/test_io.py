@@ -17,9 +17,11 @@ def test_csv_both_layouts_agree(tmp_path):
     rng = np.random.default_rng(0)
     q = rng.normal(size=(5, 4))
     t = np.arange(5) * 0.5
-    wxyz = "t,w,x,y,z\n" + "".join(f"{a},{b},{c},{d},{e}\n" for a, (b, c, d, e) in zip(t, q))
+    wxyz = "t,w,x,y,z\n" + "".join(
+        f"{a},{b},{c},{d},{e}\n" for a, (b, c, d, e) in zip(t, q, strict=True)
+    )
     xyzw = "# comment\n\nt,x,y,z,w\n" + "".join(
-        f"{a},{c},{d},{e},{b}\n" for a, (b, c, d, e) in zip(t, q)
+        f"{a},{c},{d},{e},{b}\n" for a, (b, c, d, e) in zip(t, q, strict=True)
     )
     k1 = io.read_csv(write(tmp_path, wxyz, "a.csv"))
     k2 = io.read_csv(write(tmp_path, xyzw, "b.csv"))
