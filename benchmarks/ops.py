@@ -1,117 +1,308 @@
-"""Streaming quaternion ops at N elements on the CPU, as ratios to the floor.
+"""Batched quaternion ops against the floor and the peers, over sizes and dtypes.
 
-The floor is a jitted `a + b` over the same arrays (memory bandwidth). Each time
-is the median of repeated runs; peers run in the same process on the same data.
+For each N and dtype, every op runs jitted in quatjax and, in the same process on
+the same data, in numpy-quaternion, SciPy (`Rotation`), jaxlie and fastquat where
+they have it; the floor is a jitted `a + b` over the same bytes (two `(N, 4)`
+arrays in, one out). Times are medians; ratios are to the floor. Also: the
+dispatch cost of one jitted single-quaternion op against SciPy's per-call cost,
+and compile times. Prints Markdown, writes `benchmarks/results/ops.json`.
 
-    python benchmarks/ops.py [--n 1000000] [--dtype float64] [--repeat 20]
+    python benchmarks/ops.py [--sizes 1000 100000 1000000 10000000] [--dtypes float32 float64]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import statistics
 import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import quatjax as qj  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+OPS = (
+    "multiply",
+    "conjugate",
+    "normalize",
+    "rotate",
+    "to_matrix",
+    "from_matrix",
+    "to_euler",
+    "from_euler",
+    "log",
+    "exp",
+    "to_rotvec",
+    "from_rotvec",
+    "slerp",
+)
 
 
-def median_time(fn, repeat: int) -> float:
-    fn()  # warm up (compile)
-    times = []
+def median_time(fn, repeat: int, budget_s: float = 3.0) -> float:
+    fn()  # warm up (compile, caches)
+    out = []
+    start = time.perf_counter()
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        out.append(time.perf_counter() - t0)
+        if time.perf_counter() - start > budget_s and len(out) >= 3:
+            break
+    return statistics.median(out)
 
 
 def block(f):
     return lambda: jax.block_until_ready(f())
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--n", type=int, default=1_000_000)
-    parser.add_argument("--dtype", default="float64", choices=["float32", "float64"])
-    parser.add_argument("--repeat", type=int, default=20)
-    args = parser.parse_args()
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    import quatjax as qj
-
+def data(n: int, dtype: str):
     rng = np.random.default_rng(0)
-    p = rng.normal(size=(args.n, 4)).astype(args.dtype)
+    p = rng.normal(size=(n, 4))
     p /= np.linalg.norm(p, axis=-1, keepdims=True)
-    q = rng.normal(size=(args.n, 4)).astype(args.dtype)
+    q = rng.normal(size=(n, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    v = rng.normal(size=(args.n, 3)).astype(args.dtype)
-    jp, jq, jv = jnp.asarray(p), jnp.asarray(q), jnp.asarray(v)
+    v = rng.normal(size=(n, 3))
+    t = rng.uniform(size=n)
+    return {k: x.astype(dtype) for k, x in dict(p=p, q=q, v=v, t=t).items()}
 
-    add = jax.jit(lambda a, b: a + b)
-    floor = median_time(block(lambda: add(jp, jq)), args.repeat)
-    rows = []
 
-    def row(name, fn):
-        t = median_time(fn, args.repeat)
-        rows.append((name, t, t / floor))
+def quatjax_ops(d):
+    p, q, v, t = (jnp.asarray(d[k]) for k in "pqvt")
+    m = jax.jit(qj.to_matrix)(p)
+    e = jax.jit(lambda x: qj.to_euler(x, "ZYX"))(p)
+    rv = jax.jit(qj.to_rotvec)(p)
+    lg = jax.jit(qj.log)(p)
+    calls = {
+        "multiply": (qj.multiply, (p, q)),
+        "conjugate": (qj.conjugate, (p,)),
+        "normalize": (qj.normalize, (p,)),
+        "rotate": (qj.rotate, (p, v)),
+        "to_matrix": (qj.to_matrix, (p,)),
+        "from_matrix": (qj.from_matrix, (m,)),
+        "to_euler": (lambda x: qj.to_euler(x, "ZYX"), (p,)),
+        "from_euler": (lambda x: qj.from_euler(x, "ZYX"), (e,)),
+        "log": (qj.log, (p,)),
+        "exp": (qj.exp, (lg,)),
+        "to_rotvec": (qj.to_rotvec, (p,)),
+        "from_rotvec": (qj.from_rotvec, (rv,)),
+        "slerp": (qj.slerp, (p, q, t)),
+    }
+    return {k: (jax.jit(f), args) for k, (f, args) in calls.items()}
 
-    mul = jax.jit(qj.multiply)
-    rot = jax.jit(qj.rotate)
-    row("quatjax multiply", block(lambda: mul(jp, jq)))
-    row("quatjax conjugate", block(lambda: jax.jit(qj.conjugate)(jp)))
-    row("quatjax normalize", block(lambda: jax.jit(qj.normalize)(jp)))
-    row("quatjax rotate", block(lambda: rot(jp, jv)))
+
+def peer_ops(d, dtype: str):
+    """`{op: {peer: thunk}}` for the peers that have the op (at this dtype)."""
+    out: dict[str, dict[str, object]] = {k: {} for k in OPS}
+    p, q, v, t = (d[k] for k in "pqvt")
     try:
-        import quaternion as npq
+        import quaternion as npq  # float64 only
 
-        a, b = npq.as_quat_array(p.astype(np.float64)), npq.as_quat_array(q.astype(np.float64))
-        row("numpy-quaternion multiply (float64)", lambda: a * b)
-        row("numpy-quaternion rotate_vectors", lambda: npq.rotate_vectors(a[:1], v)[0])
+        if dtype == "float64":
+            a, b = npq.as_quat_array(p), npq.as_quat_array(q)
+            vq = npq.as_quat_array(np.concatenate([np.zeros((len(v), 1)), v], axis=1))
+            mats = npq.as_rotation_matrix(a)
+            rvs = npq.as_rotation_vector(a)
+            out["multiply"]["numpy-quaternion"] = lambda: a * b
+            out["conjugate"]["numpy-quaternion"] = lambda: a.conjugate()
+            out["normalize"]["numpy-quaternion"] = lambda: a.normalized()
+            out["rotate"]["numpy-quaternion"] = lambda: a * vq * a.conjugate()
+            out["to_matrix"]["numpy-quaternion"] = lambda: npq.as_rotation_matrix(a)
+            out["from_matrix"]["numpy-quaternion"] = lambda: npq.from_rotation_matrix(mats)
+            out["log"]["numpy-quaternion"] = lambda: np.log(a)
+            out["exp"]["numpy-quaternion"] = lambda: np.exp(a)
+            out["to_rotvec"]["numpy-quaternion"] = lambda: npq.as_rotation_vector(a)
+            out["from_rotvec"]["numpy-quaternion"] = lambda: npq.from_rotation_vector(rvs)
+            out["slerp"]["numpy-quaternion"] = lambda: npq.slerp_evaluate(a, b, t)
     except ImportError:
         pass
     try:
-        from scipy.spatial.transform import Rotation as R
+        from scipy.spatial.transform import Rotation as R  # float64 internally
 
-        rp = R.from_quat(p, scalar_first=True)
-        rq = R.from_quat(q, scalar_first=True)
-        row("scipy Rotation compose (float64)", lambda: rp * rq)
-        row("scipy Rotation apply (float64)", lambda: rp.apply(v))
+        rp, rq = R.from_quat(p, scalar_first=True), R.from_quat(q, scalar_first=True)
+        mats, eul, rvs = rp.as_matrix(), rp.as_euler("ZYX"), rp.as_rotvec()
+        out["multiply"]["SciPy"] = lambda: rp * rq
+        out["conjugate"]["SciPy"] = lambda: rp.inv()
+        out["rotate"]["SciPy"] = lambda: rp.apply(v)
+        out["to_matrix"]["SciPy"] = lambda: rp.as_matrix()
+        out["from_matrix"]["SciPy"] = lambda: R.from_matrix(mats)
+        out["to_euler"]["SciPy"] = lambda: rp.as_euler("ZYX")
+        out["from_euler"]["SciPy"] = lambda: R.from_euler("ZYX", eul)
+        out["to_rotvec"]["SciPy"] = lambda: rp.as_rotvec()
+        out["from_rotvec"]["SciPy"] = lambda: R.from_rotvec(rvs)
     except ImportError:
         pass
     try:
         import jaxlie
 
+        jp, jq, jv = jnp.asarray(p), jnp.asarray(q), jnp.asarray(v)
+        so3 = jax.vmap(jaxlie.SO3)
         comp = jax.jit(jax.vmap(lambda a, b: (jaxlie.SO3(a) @ jaxlie.SO3(b)).wxyz))
-        row("jaxlie SO3 compose", block(lambda: comp(jp, jq)))
+        inv = jax.jit(jax.vmap(lambda a: jaxlie.SO3(a).inverse().wxyz))
         app = jax.jit(jax.vmap(lambda a, x: jaxlie.SO3(a).apply(x)))
-        row("jaxlie SO3 apply", block(lambda: app(jp, jv)))
+        mat = jax.jit(jax.vmap(lambda a: jaxlie.SO3(a).as_matrix()))
+        mats = mat(jp)
+        frm = jax.jit(jax.vmap(lambda m: jaxlie.SO3.from_matrix(m).wxyz))
+        lg = jax.jit(jax.vmap(lambda a: jaxlie.SO3(a).log()))
+        tangents = lg(jp)
+        ex = jax.jit(jax.vmap(lambda w: jaxlie.SO3.exp(w).wxyz))
+        del so3
+        out["multiply"]["jaxlie"] = block(lambda: comp(jp, jq))
+        out["conjugate"]["jaxlie"] = block(lambda: inv(jp))
+        out["rotate"]["jaxlie"] = block(lambda: app(jp, jv))
+        out["to_matrix"]["jaxlie"] = block(lambda: mat(jp))
+        out["from_matrix"]["jaxlie"] = block(lambda: frm(mats))
+        out["to_rotvec"]["jaxlie"] = block(lambda: lg(jp))
+        out["from_rotvec"]["jaxlie"] = block(lambda: ex(tangents))
     except ImportError:
         pass
     try:
         import fastquat
 
-        fa = (
-            fastquat.Quaternion.from_array(jp)
-            if hasattr(fastquat.Quaternion, "from_array")
-            else None
-        )
-        if fa is not None:
-            fb = fastquat.Quaternion.from_array(jq)
-            fm = jax.jit(lambda x, y: x * y)
-            row("fastquat multiply", block(lambda: fm(fa, fb)))
-    except Exception as err:  # fastquat's API differs across versions
-        print(f"(fastquat skipped: {err})")
+        Q = fastquat.Quaternion
+        fa, fb = Q.from_array(jnp.asarray(p)), Q.from_array(jnp.asarray(q))
+        fv, ft = jnp.asarray(v), jnp.asarray(t)
+        fmats = jnp.asarray(R.from_quat(p, scalar_first=True).as_matrix().astype(dtype))
+        flog = jax.jit(lambda x: x.log())(fa)
+        unary = {
+            "conjugate": lambda x: x.conj(),
+            "normalize": lambda x: x.normalize(),
+            "to_matrix": lambda x: x.to_rotation_matrix(),
+            "log": lambda x: x.log(),
+        }
+        for op, f in unary.items():
+            fj = jax.jit(f)
+            out[op]["fastquat"] = block(lambda fj=fj: fj(fa))
+        fm = jax.jit(lambda x, y: x * y)
+        out["multiply"]["fastquat"] = block(lambda: fm(fa, fb))
+        fr = jax.jit(lambda x, y: x.rotate_vector(y))
+        out["rotate"]["fastquat"] = block(lambda: fr(fa, fv))
+        ff = jax.jit(Q.from_rotation_matrix)
+        out["from_matrix"]["fastquat"] = block(lambda: ff(fmats))
+        fe = jax.jit(lambda x: x.exp())
+        out["exp"]["fastquat"] = block(lambda: fe(flog))
+        fs = jax.jit(lambda x, y, s: x.slerp(y, s))
+        out["slerp"]["fastquat"] = block(lambda: fs(fa, fb, ft))
+    except Exception as err:  # its API differs across versions
+        print(f"(fastquat skipped: {type(err).__name__}: {err})")
+    return out
 
-    print(
-        f"N = {args.n}, {args.dtype}, CPU ({jax.devices()[0].device_kind}), median of {args.repeat}"
+
+def dispatch_overhead(repeat: int = 2000):
+    """One quaternion: jitted quatjax call vs SciPy's per-call cost, in microseconds."""
+    from scipy.spatial.transform import Rotation as R
+
+    p, q = qj.random(jax.random.PRNGKey(0), (2,), jnp.float64)
+    mul = jax.jit(qj.multiply)
+    jax.block_until_ready(mul(p, q))
+    rp, rq = (
+        R.from_quat(np.asarray(p), scalar_first=True),
+        R.from_quat(np.asarray(q), scalar_first=True),
     )
-    print(f"floor (jitted a + b): {floor * 1e3:.3f} ms")
-    print("| op | time (ms) | ratio to floor |")
-    print("| --- | ---: | ---: |")
-    for name, t, r in rows:
-        print(f"| {name} | {t * 1e3:.3f} | {r:.2f} |")
+
+    def per_call(fn):
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(repeat):
+            fn()
+        return (time.perf_counter() - t0) / repeat * 1e6
+
+    return {
+        "quatjax_jit_multiply_us": per_call(lambda: jax.block_until_ready(mul(p, q))),
+        "scipy_compose_us": per_call(lambda: rp * rq),
+        "scipy_from_quat_compose_as_quat_us": per_call(
+            lambda: (R.from_quat(np.asarray(p), scalar_first=True) * rq).as_quat()
+        ),
+    }
+
+
+def compile_times():
+    out = {}
+    x = jnp.ones((1000, 4)) / 2.0
+    for name in ("multiply", "slerp", "from_matrix", "to_euler"):
+        f = {
+            "multiply": lambda a: qj.multiply(a, a),
+            "slerp": lambda a: qj.slerp(a, a[::-1], 0.3),
+            "from_matrix": lambda a: qj.from_matrix(qj.to_matrix(a)),
+            "to_euler": lambda a: qj.to_euler(a, "ZYX"),
+        }[name]
+        t0 = time.perf_counter()
+        jax.jit(f).lower(x).compile()
+        out[name] = time.perf_counter() - t0
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=[1000, 100_000, 1_000_000, 10_000_000]
+    )
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--repeat", type=int, default=15)
+    args = parser.parse_args()
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{jax.devices()[0].platform}",
+        "rows": [],
+    }
+    for dtype in args.dtypes:
+        for n in args.sizes:
+            d = data(n, dtype)
+            a, b = jnp.asarray(d["p"]), jnp.asarray(d["q"])
+            add = jax.jit(lambda x, y: x + y)
+            floor = median_time(block(lambda a=a, b=b: add(a, b)), args.repeat)
+            ours = quatjax_ops(d)
+            peers = peer_ops(d, dtype)
+            for op in OPS:
+                f, fargs = ours[op]
+                t_q = median_time(block(lambda f=f, fargs=fargs: f(*fargs)), args.repeat)
+                row = {"dtype": dtype, "n": n, "op": op, "floor_s": floor, "quatjax_s": t_q}
+                for peer, fn in peers[op].items():
+                    row[f"{peer}_s"] = median_time(fn, args.repeat)
+                results["rows"].append(row)
+            print(f"done {dtype} N={n}", flush=True)
+    results["dispatch"] = dispatch_overhead()
+    results["compile_s"] = compile_times()
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "ops.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    print(markdown(results))
+
+
+def markdown(results) -> str:
+    peers = ["numpy-quaternion", "SciPy", "jaxlie", "fastquat"]
+    lines = [
+        f"Machine: {results['machine']}. Ratios to the floor (jitted `a + b`); lower is better.\n"
+    ]
+    for dtype in sorted({r["dtype"] for r in results["rows"]}):
+        for n in sorted({r["n"] for r in results["rows"] if r["dtype"] == dtype}):
+            rows = [r for r in results["rows"] if r["dtype"] == dtype and r["n"] == n]
+            lines.append(f"\n**{dtype}, N = {n:.0e}** (floor {rows[0]['floor_s'] * 1e3:.3f} ms)\n")
+            lines.append("| op | quatjax | " + " | ".join(peers) + " |")
+            lines.append("| --- | ---: |" + " ---: |" * len(peers))
+            for r in rows:
+                cells = [f"{r['quatjax_s'] / r['floor_s']:.2f}"]
+                for peer in peers:
+                    t = r.get(f"{peer}_s")
+                    cells.append("" if t is None else f"{t / r['floor_s']:.2f}")
+                lines.append(f"| {r['op']} | " + " | ".join(cells) + " |")
+    d = results["dispatch"]
+    lines.append(
+        f"\nOne quaternion: jitted `multiply` {d['quatjax_jit_multiply_us']:.1f} us per call; "
+        f"SciPy `Rotation.__mul__` {d['scipy_compose_us']:.1f} us, with `from_quat`/`as_quat` "
+        f"{d['scipy_from_quat_compose_as_quat_us']:.1f} us."
+    )
+    c = results["compile_s"]
+    lines.append(
+        "Compile times (s, N = 1000): " + ", ".join(f"{k} {v:.2f}" for k, v in c.items()) + "."
+    )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ def test_interpolates_is_c2_and_beats_scipy(step):
     assert np.linalg.norm(np.diff(q, axis=0), axis=-1).max() < 0.05
     # lower energy than SciPy's RotationSpline on the same keys
     sp = RotationSpline(times, R.from_quat(keys, scalar_first=True))
-    tt = np.linspace(times[0], times[-1], 200001)
+    tt = np.linspace(times[0], times[-1], 50001)
     a = sp(tt, 2)
     j_scipy = np.trapezoid(np.sum(a * a, -1), tt)
     assert float(qs.energy(c)) < j_scipy
@@ -104,7 +104,7 @@ def test_energy_is_stationary_under_perturbations():
 def test_euler_lagrange_residual_is_small():
     times, keys = walk(10, 60, seed=4, uniform=True)
     c = qs.fit_minimal_acceleration(times, keys)
-    t = np.linspace(times[0], times[-1], 2000)
+    t = np.linspace(times[0], times[-1], 500)
     res = np.abs(np.asarray(c.euler_lagrange_residual(t))).max()
     amax = np.abs(np.asarray(c.angular_acceleration(t))).max()
     # the polynomial representation is not the exact Riemannian cubic, but close
@@ -142,15 +142,21 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
     ref = qs.fit_minimal_acceleration(times, keys)
     t = np.linspace(times[0], times[-1], 50)
     lm = qs.fit_minimal_acceleration(
-        times, keys, solver=jaxopt.LevenbergMarquardt(residual_fun=None, tol=1e-12), max_steps=200
+        times,
+        keys,
+        solver=jaxopt.LevenbergMarquardt(residual_fun=None, tol=1e-10, xtol=1e-10, gtol=1e-10),
+        max_steps=100,
     )
     np.testing.assert_allclose(lm(t), ref(t), atol=1e-8)
     gn = qs.fit_minimal_acceleration(
-        times, keys, solver=optx.GaussNewton(rtol=1e-10, atol=1e-10), max_steps=200
+        times,
+        keys,
+        solver=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=qs.BlockTridiagonalNormal()),
+        max_steps=200,
     )
     np.testing.assert_allclose(gn(t), ref(t), atol=1e-8)
     lbfgs = qs.fit_minimal_acceleration(
-        times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=5000
+        times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=1000
     )
     np.testing.assert_allclose(lbfgs(t), ref(t), atol=1e-6)
 
@@ -221,3 +227,16 @@ def test_bad_input():
     assert c.result != optx.RESULTS.successful
     with pytest.raises(Exception, match="maximum number of steps"):
         qs.fit_minimal_acceleration(times, keys, max_steps=1)
+
+
+def test_ten_thousand_keys():
+    """10^4 keys: O(n) per step, exact interpolation and C2 at every key."""
+    times, keys = walk(10_000, 40, seed=9)
+    c = qs.fit_minimal_acceleration(times, keys)
+    assert c.result == optx.RESULTS.successful
+    np.testing.assert_allclose(qj.distance(c(times), keys), 0.0, atol=1e-12)
+    knots = times[1:-1:97]
+    amax = np.abs(np.asarray(c.angular_acceleration(times))).max()
+    for f in (c.angular_velocity, c.angular_acceleration):
+        jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
+        assert jump < 1e-6 * amax

@@ -56,7 +56,7 @@ from .._algebra import _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
-from ._banded import BlockTridiagonal, BlockTridiagonalNormal
+from ._banded import BlockTridiagonal, BlockTridiagonalNormal, block_thomas
 from ._classic import _key_tangents, _rel_log
 from ._curve import AbstractCurve, check_times_keys, gauss_legendre, unflip
 from ._so3 import body_rates, right_jacobian_solve
@@ -228,6 +228,70 @@ def _residuals(x, problem: _Problem):
     return problem.residuals(x)
 
 
+def _segment_inputs(x: Array, deltas: Array, h: Array) -> Array:
+    return jnp.concatenate([x[:-1], x[1:, :6], deltas, h[:, None]], axis=-1)
+
+
+def _segment_energy(z: Array) -> Array:
+    r = _one_segment(z)
+    return 0.5 * jnp.sum(r * r)
+
+
+@jax.custom_jvp
+def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
+    """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`.
+
+    At the optimum `g(x, theta) = grad_x J = 0`, so `dx = -H^-1 (dg/dtheta) dtheta`.
+    Both `H` (block tridiagonal) and `dg/dtheta` come from the `(22, 22)` Hessians
+    of the per-segment energies in the segment inputs `z = (x_i, x_i+1[:6], delta_i,
+    h_i)`; `H` is solved by block Thomas. Rejected: `optimistix.ImplicitAdjoint` on
+    the whole residual function (probing Hessian-vector products of the complete
+    problem), which gives the same numbers but took ~40 s to compile a gradient
+    through the fit (measured: 8 keys, 2 CPU cores) against ~10 s here, and reverse
+    mode through it materialised the probing for every output.
+    """
+    return x
+
+
+@_implicit.defjvp
+def _implicit_jvp(primals, tangents):
+    x, times, keys, mask, fixed = primals
+    _, dtimes, dkeys, _, dfixed = tangents
+    free = (~mask).astype(x.dtype)
+    xe = jnp.where(mask, fixed, x)
+
+    def deltas_of(k):
+        return 2.0 * _rel_log(k[:-1], k[1:])
+
+    deltas, ddeltas = jax.jvp(deltas_of, (keys,), (dkeys,))
+    h, dh = jnp.diff(times), jnp.diff(dtimes)
+    z = _segment_inputs(xe, deltas, h)
+    hess = jax.vmap(jax.hessian(_segment_energy))(z)  # (n-1, 22, 22)
+    dxe = jnp.where(mask, dfixed, 0.0)
+    dz = _segment_inputs(dxe, ddeltas, dh)
+    dgz = jnp.einsum("sij,sj->si", hess, dz)  # d(grad_z E_s) at fixed x
+    n, b = x.shape
+
+    def scatter(gz):  # per-segment z-gradients -> per-key x-gradients (n, b)
+        out = jnp.zeros((n, b), x.dtype).at[:-1].add(gz[:, _Z_LEFT])
+        return out.at[1:, :6].add(gz[:, _Z_RIGHT])
+
+    dg = free * scatter(dgz) - jnp.where(mask, dfixed, 0.0)
+    # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
+    hll = hess[:, _Z_LEFT, _Z_LEFT]
+    hlr = jnp.zeros((n - 1, b, b), x.dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
+    hrr = jnp.zeros((n - 1, b, b), x.dtype).at[:, :6, :6].set(hess[:, _Z_RIGHT, _Z_RIGHT])
+    diag = jnp.zeros((n, b, b), x.dtype).at[:-1].add(hll).at[1:].add(hrr)
+    upper = jnp.zeros((n, b, b), x.dtype).at[:-1].set(hlr)
+    lower = jnp.zeros((n, b, b), x.dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    outer = free[:, :, None] * free[:, None, :]
+    diag = diag * outer + jax.vmap(jnp.diag)(mask.astype(x.dtype))
+    upper = upper * free[:, :, None] * jnp.roll(free, -1, axis=0)[:, None, :]
+    lower = lower * free[:, :, None] * jnp.roll(free, 1, axis=0)[:, None, :]
+    dx = -block_thomas(diag, lower, upper, dg)
+    return x, dx
+
+
 class MinimalAcceleration(AbstractCurve):
     """The interpolating curve of least angular acceleration; see `fit_minimal_acceleration`.
 
@@ -368,7 +432,11 @@ def fit_minimal_acceleration(
     y0 = y0.at[:, 0:3].set(2.0 * _key_tangents(times, keys))
     y0 = problem.effective(y0)
 
-    x, result, stats = _solve(problem, y0, solver, max_steps, throw)
+    # Solve on values only; derivatives come from `_implicit` (the implicit function
+    # theorem with the banded Hessian), whatever the solver.
+    frozen = jax.lax.stop_gradient(problem)
+    x, result, stats = _solve(frozen, jax.lax.stop_gradient(y0), solver, max_steps, throw)
+    x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
     return MinimalAcceleration(
         times,

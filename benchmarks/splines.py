@@ -1,0 +1,299 @@
+"""Curves against SciPy's `RotationSpline`: sampling, fitting, batches, energy, motion capture.
+
+Everything runs in one process on the same keys; times are medians of repeated runs,
+compile times are reported apart. Writes the tables (Markdown) to stdout, JSON to
+`benchmarks/results/splines.json` and the README figure
+`docs/figures/acceleration.png`.
+
+    python benchmarks/splines.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation, RotationSpline  # noqa: E402
+
+import quatjax as qj  # noqa: E402
+from quatjax import io  # noqa: E402
+from quatjax import splines as qs  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+CURVES = {
+    "piecewise slerp": qs.piecewise_slerp,
+    "squad": qs.squad,
+    "Catmull-Rom": qs.catmull_rom,
+    "minimal acceleration": qs.fit_minimal_acceleration,
+}
+
+
+def walk(n: int, step_deg: float, seed: int):
+    """`n` keys, each a random rotation of `step_deg` from the last, at uneven times."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(n - 1, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    steps = Rotation.from_rotvec(axes * np.radians(step_deg))
+    rots = [Rotation.identity()]
+    for s in steps:
+        rots.append(rots[-1] * s)
+    keys = Rotation.concatenate(rots).as_quat(scalar_first=True)
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 1.5, n - 1))])
+    return times, keys
+
+
+def median_time(fn, repeat: int) -> float:
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return statistics.median(out)
+
+
+def scipy_energy(spline, times, samples=100001) -> float:
+    t = np.linspace(times[0], times[-1], samples)
+    a = spline(t, 2)
+    return float(np.trapezoid(np.sum(a * a, axis=-1), t))
+
+
+def bench_sampling(repeat: int):
+    times, keys = walk(100, 60, seed=0)
+    t = np.sort(np.random.default_rng(1).uniform(times[0], times[-1], 100_000))
+    sp = RotationSpline(times, Rotation.from_quat(keys, scalar_first=True))
+    t_scipy = median_time(lambda: sp(t), repeat)
+    tj = jnp.asarray(t)
+    rows = []
+    for name, build in {**CURVES, "B-spline": qs.bspline}.items():
+        curve = build(jnp.asarray(times), jnp.asarray(keys))
+        sample = eqx.filter_jit(lambda c, t: c(t))
+        jax.block_until_ready(sample(curve, tj))
+        tq = median_time(lambda c=curve: jax.block_until_ready(sample(c, tj)), repeat)
+        rows.append(
+            {"curve": name, "ms": tq * 1e3, "scipy_ms": t_scipy * 1e3, "speedup": t_scipy / tq}
+        )
+    return rows
+
+
+def bench_fit(sizes, repeat: int):
+    rows = []
+    for n in sizes:
+        times, keys = walk(n, 60, seed=n)
+        rot = Rotation.from_quat(keys, scalar_first=True)
+        t_scipy = median_time(lambda: RotationSpline(times, rot), repeat)
+        fit = jax.jit(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients)
+        tj, kj = jnp.asarray(times), jnp.asarray(keys)
+        t0 = time.perf_counter()
+        compiled = fit.lower(tj, kj).compile()
+        t_compile = time.perf_counter() - t0
+        reps = repeat if n <= 1000 else 1
+        t_fit = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), reps)
+        steps = int(qs.fit_minimal_acceleration(tj, kj).stats["num_steps"]) if n <= 1000 else None
+        rows.append(
+            {
+                "n": n,
+                "quatjax_ms": t_fit * 1e3,
+                "compile_s": t_compile,
+                "scipy_ms": t_scipy * 1e3,
+                "ratio": t_fit / t_scipy,
+                "steps": steps,
+            }
+        )
+    return rows
+
+
+def bench_batch(batch: int, n: int):
+    data = [walk(n, 60, seed=1000 + i) for i in range(batch)]
+    times = np.stack([d[0] for d in data])
+    keys = np.stack([d[1] for d in data])
+    t0 = time.perf_counter()
+    for i in range(batch):
+        RotationSpline(times[i], Rotation.from_quat(keys[i], scalar_first=True))
+    t_scipy = time.perf_counter() - t0
+    fit = jax.jit(jax.vmap(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients))
+    tj, kj = jnp.asarray(times), jnp.asarray(keys)
+    t0 = time.perf_counter()
+    compiled = fit.lower(tj, kj).compile()
+    t_compile = time.perf_counter() - t0
+    t_fit = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
+    return {
+        "batch": batch,
+        "n": n,
+        "quatjax_s": t_fit,
+        "compile_s": t_compile,
+        "scipy_loop_s": t_scipy,
+        "speedup": t_scipy / t_fit,
+    }
+
+
+def bench_energy():
+    rows = []
+    for step in (10, 30, 60, 90, 150, 175):
+        times, keys = walk(20, step, seed=step)
+        row = {"step_deg": step}
+        for name in ("squad", "Catmull-Rom", "minimal acceleration"):
+            row[name] = float(qs.energy(CURVES[name](jnp.asarray(times), jnp.asarray(keys))))
+        sp = RotationSpline(times, Rotation.from_quat(keys, scalar_first=True))
+        row["SciPy RotationSpline"] = scipy_energy(sp, times)
+        rows.append(row)
+    return rows
+
+
+def bench_mocap():
+    rows = []
+    for clip_name in ("mocapbank_clip.bvh", "mixamo_clip.bvh"):
+        clip = io.read_bvh(io.example_path(f"mocap/{clip_name}"))
+        q = np.moveaxis(clip.quaternions, 1, 0)
+        t = clip.times
+        keep = np.arange(0, len(t), 4)
+        if keep[-1] != len(t) - 1:
+            keep = np.append(keep, len(t) - 1)
+        drop = np.setdiff1d(np.arange(len(t)), keep)
+        tk, kk, td = jnp.asarray(t[keep]), jnp.asarray(q[:, keep]), jnp.asarray(t[drop])
+        truth = jnp.asarray(q[:, drop])
+        errors = {}
+        for name, build in CURVES.items():
+            curves = jax.vmap(lambda k, b=build: b(tk, k))(kk)
+            est = jax.vmap(lambda c: c(td))(curves)
+            errors[name] = np.degrees(np.asarray(qj.distance(est, truth)))
+        errors["SciPy RotationSpline"] = np.stack(
+            [
+                np.degrees(
+                    (
+                        RotationSpline(t[keep], Rotation.from_quat(q[j, keep], scalar_first=True))(
+                            t[drop]
+                        )
+                        * Rotation.from_quat(q[j, drop], scalar_first=True).inv()
+                    ).magnitude()
+                )
+                for j in range(q.shape[0])
+            ]
+        )
+        for name, e in errors.items():
+            rows.append(
+                {
+                    "clip": clip_name,
+                    "joints": q.shape[0],
+                    "keys": len(keep),
+                    "curve": name,
+                    "median_deg": float(np.median(e)),
+                    "p95_deg": float(np.percentile(e, 95)),
+                    "max_deg": float(e.max()),
+                    "rms_deg": float(np.sqrt(np.mean(e**2))),
+                }
+            )
+    return rows
+
+
+def figure(path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = io.read_csv(io.example_path())
+    times, keys = jnp.asarray(k.times), jnp.asarray(k.keys)
+    t = np.linspace(k.times[0], k.times[-1], 3001)
+    sp = RotationSpline(k.times, Rotation.from_quat(k.keys, scalar_first=True))
+    fig, ax = plt.subplots(figsize=(9, 3.6), constrained_layout=True)
+    tj = jnp.asarray(t)
+    minimal = qs.fit_minimal_acceleration(times, keys)
+    for name, acc in [
+        ("squad", qs.squad(times, keys).angular_acceleration(tj)),
+        ("SciPy RotationSpline", sp(t, 2)),
+        ("quatjax minimal acceleration", minimal.angular_acceleration(tj)),
+    ]:
+        j = np.trapezoid(np.sum(np.asarray(acc) ** 2, -1), t)
+        ax.plot(t, np.linalg.norm(np.asarray(acc), axis=-1), label=f"{name} (J = {j:.1f})")
+    for tk in k.times:
+        ax.axvline(tk, color="0.85", lw=0.8, zorder=0)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|angular acceleration| (rad/s$^2$)")
+    ax.set_title("Eight keyframes (quatjax/data/example.csv): angular acceleration of three curves")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def markdown(results) -> str:
+    out = []
+    out.append(
+        "Sampling 10^5 times on a 100-key curve (jitted; SciPy `RotationSpline.__call__`):\n"
+    )
+    out.append("| curve | quatjax (ms) | SciPy (ms) | speed-up |\n| --- | ---: | ---: | ---: |")
+    for r in results["sampling"]:
+        out.append(f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |")
+    out.append("\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`):\n")
+    out.append(
+        "| keys | quatjax fit (ms) | LM steps | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
+        "| ---: | ---: | ---: | ---: | ---: | ---: |"
+    )
+    for r in results["fit"]:
+        steps = "" if r["steps"] is None else r["steps"]
+        out.append(
+            f"| {r['n']} | {r['quatjax_ms']:.1f} | {steps} | {r['compile_s']:.1f} | "
+            f"{r['scipy_ms']:.2f} | {r['ratio']:.0f}x |"
+        )
+    b = results["batch"]
+    out.append(
+        f"\nBatch: {b['batch']} curves x {b['n']} keys, one vmapped fit {b['quatjax_s']:.2f} s "
+        f"(compile {b['compile_s']:.1f} s) vs a Python loop of SciPy {b['scipy_loop_s']:.2f} s: "
+        f"{b['speedup']:.1f}x.\n"
+    )
+    out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
+    names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]
+    out.append("| step | " + " | ".join(names) + " |\n| ---: |" + " ---: |" * len(names))
+    for r in results["energy"]:
+        out.append(f"| {r['step_deg']} deg | " + " | ".join(f"{r[n]:.2f}" for n in names) + " |")
+    out.append(
+        "\nMotion capture: every 4th frame kept as keys, error at the dropped frames (degrees):\n"
+    )
+    out.append(
+        "| clip | curve | median | 95th pct | max | RMS |\n"
+        "| --- | --- | ---: | ---: | ---: | ---: |"
+    )
+    for r in results["mocap"]:
+        out.append(
+            f"| {r['clip']} ({r['joints']} joints, {r['keys']} keys) | {r['curve']} | "
+            f"{r['median_deg']:.4f} | {r['p95_deg']:.3f} | {r['max_deg']:.2f} | "
+            f"{r['rms_deg']:.3f} |"
+        )
+    return "\n".join(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="skip 10^4 keys, batch of 100")
+    args = parser.parse_args()
+    sizes = [10, 100, 1000] if args.quick else [10, 100, 1000, 10000]
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{jax.devices()[0].platform}",
+        "sampling": bench_sampling(repeat=7),
+        "fit": bench_fit(sizes, repeat=5),
+        "batch": bench_batch(100 if args.quick else 1000, 20),
+        "energy": bench_energy(),
+        "mocap": bench_mocap(),
+    }
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "splines.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    os.makedirs(os.path.join(ROOT, "docs", "figures"), exist_ok=True)
+    figure(os.path.join(ROOT, "docs", "figures", "acceleration.png"))
+    print(f"Machine: {results['machine']}\n")
+    print(markdown(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""quatjax under `jax.sharding`: a 4-device CPU mesh in a subprocess.
+
+XLA's device count is fixed when JAX starts, so the check runs in a fresh
+interpreter with `--xla_force_host_platform_device_count=4`. It compares sharded
+results with the single-device ones and checks that outputs keep the sharding.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent(
+    """
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    import quatjax as qj
+    from quatjax import splines as qs
+
+    devices = jax.devices()
+    assert len(devices) == 4, devices
+    mesh = Mesh(np.array(devices), ("batch",))
+    shard = NamedSharding(mesh, P("batch"))
+
+    def check(name, sharded, single):
+        assert isinstance(sharded.sharding, NamedSharding), (name, sharded.sharding)
+        assert sharded.sharding.spec == P("batch"), (name, sharded.sharding.spec)
+        assert len(sharded.addressable_shards) == 4, name
+        err = float(jnp.max(jnp.abs(sharded - single)))
+        assert err < 1e-12, (name, err)
+        print("ok", name, err)
+
+    key = jax.random.PRNGKey(0)
+    p, q = qj.random(key, (2, 4096), jnp.float64)
+    v = jax.random.normal(key, (4096, 3), jnp.float64)
+    t = jnp.linspace(0.0, 1.0, 4096)
+    ps, qs_, vs, ts = (jax.device_put(x, shard) for x in (p, q, v, t))
+    for name, f, args, args_s in [
+        ("multiply", qj.multiply, (p, q), (ps, qs_)),
+        ("rotate", qj.rotate, (p, v), (ps, vs)),
+        ("slerp", qj.slerp, (p, q, t), (ps, qs_, ts)),
+        ("to_rotvec", qj.to_rotvec, (p,), (ps,)),
+        ("from_matrix", lambda m: qj.canonicalize(qj.from_matrix(m)), (qj.to_matrix(p),),
+         (jax.device_put(qj.to_matrix(p), shard),)),
+    ]:
+        fj = jax.jit(f)
+        check(name, fj(*args_s), fj(*args))
+
+    # a vmapped batch of minimal-acceleration fits, batch axis over the mesh
+    steps = qj.from_rotvec(0.9 * jax.random.normal(key, (8, 5, 3), jnp.float64))
+    keys = jax.lax.associative_scan(qj.multiply, steps, axis=1)
+    times = jnp.broadcast_to(jnp.arange(5.0), (8, 5))
+    ts_ = jnp.linspace(0.0, 4.0, 33)
+    fit = jax.jit(jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)))
+    sharded = fit(jax.device_put(times, shard), jax.device_put(keys, shard))
+    single = jnp.stack([qs.fit_minimal_acceleration(times[i], keys[i])(ts_) for i in range(8)])
+    assert isinstance(sharded.sharding, NamedSharding) and sharded.sharding.spec == P("batch")
+    err = float(jnp.max(jnp.abs(sharded - single)))
+    # a vmapped solve iterates until every member converges: equal to the solver tolerance
+    assert err < 1e-7, err
+    print("ok fit", err)
+    """
+)
+
+
+def test_sharded_ops_and_fits_equal_single_device():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    env["JAX_PLATFORMS"] = "cpu"
+    p = subprocess.run(
+        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    for name in ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "fit"):
+        assert f"ok {name}" in p.stdout, p.stdout
