@@ -45,15 +45,19 @@ OPS = (
 )
 
 
-def median_time(fn, repeat: int, budget_s: float = 3.0) -> float:
+def median_time(fn, repeat: int, budget_s: float = 2.0, min_repeat: int = 3) -> float:
+    """Median of up to `repeat` runs after a warm-up, stopping after `budget_s`."""
+    t0 = time.perf_counter()
     fn()  # warm up (compile, caches)
+    if time.perf_counter() - t0 > 4 * budget_s:  # seconds per call (10^7 in SciPy): once more
+        min_repeat = 1
     out = []
     start = time.perf_counter()
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         out.append(time.perf_counter() - t0)
-        if time.perf_counter() - start > budget_s and len(out) >= 3:
+        if time.perf_counter() - start > budget_s and len(out) >= min_repeat:
             break
     return statistics.median(out)
 
@@ -245,7 +249,12 @@ def main() -> None:
     )
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     parser.add_argument("--repeat", type=int, default=15)
+    parser.add_argument("--markdown", action="store_true", help="print the tables of the last run")
     args = parser.parse_args()
+    if args.markdown:
+        with open(os.path.join(HERE, "results", "ops.json")) as f:
+            print(markdown(json.load(f)))
+        return
     results = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{jax.devices()[0].platform}",
@@ -264,15 +273,26 @@ def main() -> None:
                 t_q = median_time(block(lambda f=f, fargs=fargs: f(*fargs)), args.repeat)
                 row = {"dtype": dtype, "n": n, "op": op, "floor_s": floor, "quatjax_s": t_q}
                 for peer, fn in peers[op].items():
-                    row[f"{peer}_s"] = median_time(fn, args.repeat)
+                    try:
+                        row[f"{peer}_s"] = median_time(fn, args.repeat)
+                    except Exception as err:  # a peer's own bug: record it, keep going
+                        row[f"{peer}_error"] = f"{type(err).__name__}: {str(err)[:120]}"
+                        results.setdefault("peer_errors", {})[f"{peer} {op}"] = row[f"{peer}_error"]
                 results["rows"].append(row)
             print(f"done {dtype} N={n}", flush=True)
+            save(results)  # a long run that is cut short keeps what it measured
     results["dispatch"] = dispatch_overhead()
     results["compile_s"] = compile_times()
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "ops.json"), "w") as f:
-        json.dump(results, f, indent=1)
+    save(results)
     print(markdown(results))
+
+
+def save(results) -> None:
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    path = os.path.join(HERE, "results", "ops.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(results, f, indent=1)
+    os.replace(path + ".tmp", path)
 
 
 def markdown(results) -> str:
@@ -292,6 +312,10 @@ def markdown(results) -> str:
                     t = r.get(f"{peer}_s")
                     cells.append("" if t is None else f"{t / r['floor_s']:.2f}")
                 lines.append(f"| {r['op']} | " + " | ".join(cells) + " |")
+    for what, err in results.get("peer_errors", {}).items():
+        lines.append(f"\n(failed in the peer, left blank: {what}: {err})")
+    if "dispatch" not in results:
+        return "\n".join(lines)
     d = results["dispatch"]
     lines.append(
         f"\nOne quaternion: jitted `multiply` {d['quatjax_jit_multiply_us']:.1f} us per call; "

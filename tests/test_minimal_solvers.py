@@ -1,0 +1,89 @@
+"""The minimal-acceleration fit with other solvers, dtypes and transformations.
+
+Apart from `test_minimal.py` so that the two halves run on different test workers.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxopt
+import numpy as np
+import optimistix as optx
+
+import quatjax as qj
+from quatjax import splines as qs
+
+from .test_splines import walk
+
+
+def test_float32():
+    times, keys = walk(8, 60, seed=5)
+    c = qs.fit_minimal_acceleration(jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32))
+    assert c.coefficients.dtype == jnp.float32
+    np.testing.assert_allclose(
+        qj.distance(c(jnp.asarray(times, jnp.float32)), jnp.asarray(keys, jnp.float32)),
+        0.0,
+        atol=1e-5,
+    )
+    c64 = qs.fit_minimal_acceleration(times, keys)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(c64)), rtol=1e-3)
+
+
+def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
+    times, keys = walk(6, 60, seed=6)
+    ref = qs.fit_minimal_acceleration(times, keys)
+    t = np.linspace(times[0], times[-1], 50)
+    # jaxopt.LevenbergMarquardt(residual_fun=None) is accepted too and reaches ref to 5e-11
+    # (checked by hand); it is left out here because it takes ~60 s to compile.
+    gn = qs.fit_minimal_acceleration(
+        times,
+        keys,
+        solver=optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=qs.BlockTridiagonalNormal()),
+        max_steps=200,
+    )
+    np.testing.assert_allclose(gn(t), ref(t), atol=1e-8)
+    lbfgs = qs.fit_minimal_acceleration(
+        times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=1000
+    )
+    np.testing.assert_allclose(lbfgs(t), ref(t), atol=1e-8)
+
+
+def test_vmap_and_filter_jit():
+    batch = [walk(6, 80, seed=s) for s in range(4)]
+    times = np.stack([b[0] for b in batch])
+    keys = np.stack([b[1] for b in batch])
+    t = np.linspace(1.0, 3.0, 9)
+    out = jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(t))(times, keys)
+    for i in range(4):
+        np.testing.assert_allclose(
+            out[i], qs.fit_minimal_acceleration(times[i], keys[i])(t), atol=1e-10
+        )
+    c = eqx.filter_jit(qs.fit_minimal_acceleration)(times[0], keys[0])
+    np.testing.assert_allclose(c(t), out[0], atol=1e-10)
+
+
+def test_gradients_by_implicit_differentiation_match_differences():
+    """Directional derivatives along random directions in keys, times and start velocity."""
+    times, keys = walk(5, 70, seed=7)
+    w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
+    # a tight solve, so that the differences measure the derivative, not the tolerance
+    solver = optx.LevenbergMarquardt(
+        rtol=1e-13, atol=1e-13, linear_solver=qs.BlockTridiagonalNormal()
+    )
+
+    @jax.jit
+    def sample(k, tm, v0):
+        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0, solver=solver)
+        return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
+
+    v0 = jnp.asarray([0.1, 0.2, -0.3])
+    args = (jnp.asarray(keys), jnp.asarray(times), v0)
+    grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
+    rng = np.random.default_rng(0)
+    h = 1e-5
+    for i in range(3):
+        d = rng.normal(size=args[i].shape)
+        plus = [a + h * d if j == i else a for j, a in enumerate(args)]
+        minus = [a - h * d if j == i else a for j, a in enumerate(args)]
+        fd = (sample(*plus) - sample(*minus)) / (2 * h)
+        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-6, atol=1e-9)
