@@ -250,7 +250,20 @@ def main() -> None:
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--markdown", action="store_true", help="print the tables of the last run")
+    parser.add_argument(
+        "--merge", nargs="+", metavar="JSON", help="merge the rows of earlier runs into ops.json"
+    )
     args = parser.parse_args()
+    if args.merge:
+        runs = []
+        for path in args.merge:
+            with open(path) as f:
+                runs.append(json.load(f))
+        merged = {**runs[0], "rows": [r for run in runs for r in run["rows"]]}
+        for run in runs[1:]:
+            merged.update({k: v for k, v in run.items() if k != "rows"})
+        save(merged)
+        args.markdown = True
     if args.markdown:
         with open(os.path.join(HERE, "results", "ops.json")) as f:
             print(markdown(json.load(f)))

@@ -155,7 +155,7 @@ def test_ten_thousand_keys():
     assert c.result == optx.RESULTS.successful
     np.testing.assert_allclose(qj.distance(c(times), keys), 0.0, atol=1e-12)
     knots = times[1:-1:97]
-    amax = np.abs(np.asarray(c.angular_acceleration(times))).max()
+    amax = np.abs(np.asarray(c.accelerations)).max()  # body-frame key accelerations
     for f in (c.angular_velocity, c.angular_acceleration):
         jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
         assert jump < 1e-6 * amax
