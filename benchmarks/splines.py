@@ -249,7 +249,7 @@ def markdown(results) -> str:
     out.append(
         f"\nBatch: {b['batch']} curves x {b['n']} keys, one vmapped fit {b['quatjax_s']:.2f} s "
         f"(compile {b['compile_s']:.1f} s) vs a Python loop of SciPy {b['scipy_loop_s']:.2f} s: "
-        f"{b['speedup']:.1f}x.\n"
+        f"{b['speedup']:.2f}x.\n"
     )
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
     names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]
