@@ -36,8 +36,9 @@ Solver: Levenberg-Marquardt (`optimistix.LevenbergMarquardt`) on the residuals
 residual touches the unknowns of two neighbouring keys only, so the normal
 matrix is block tridiagonal and every step is an O(n) banded solve
 (`BlockTridiagonalNormal`), started from Catmull-Rom tangents. Gradients with respect to keys,
-times and end velocities come from the implicit function theorem
-(`optimistix.ImplicitAdjoint` with the same banded solver), never by unrolling.
+times and end velocities come from the implicit function theorem (`_implicit`:
+the Hessian assembled from per-segment Hessians, solved by block Thomas), never by
+unrolling the solver.
 """
 
 from __future__ import annotations
@@ -456,8 +457,9 @@ def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
     if module.startswith("jaxopt"):
         return _solve_jaxopt(problem, y0, solver, max_steps, throw)
     solver = _trust_region_in_dtype(solver)
-    # Gradients by the implicit function theorem on grad J = 0, whose Jacobian (the
-    # Hessian of J) is block tridiagonal: the dense default would be O(n^3).
+    # `fit_minimal_acceleration` differentiates through `_implicit` and solves on
+    # stopped values; this adjoint serves direct callers of `_solve` only. Its Jacobian
+    # (the Hessian of J) is block tridiagonal: the dense default would be O(n^3).
     adjoint = optx.ImplicitAdjoint(linear_solver=BlockTridiagonal())
     if isinstance(solver, optx.AbstractRootFinder):
         sol = optx.root_find(
