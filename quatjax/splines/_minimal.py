@@ -208,7 +208,7 @@ class _Problem(eqx.Module):
         """`sqrt(h w_g) alpha(u_g)` per segment and node, and `x - fixed` where fixed."""
         h = jnp.diff(self.times)
         xe = self.effective(x)
-        z = jnp.concatenate([xe[:-1], xe[1:, :6], self.deltas, h[:, None]], axis=-1)
+        z = _segment_inputs(xe, self.deltas, h)
         pin = jnp.where(self.mask, x - self.fixed, 0.0)
         return jnp.concatenate([_segments(z).reshape(-1), pin.reshape(-1)])
 
@@ -277,7 +277,7 @@ def _implicit_jvp(primals, tangents):
         out = jnp.zeros((n, b), x.dtype).at[:-1].add(gz[:, _Z_LEFT])
         return out.at[1:, :6].add(gz[:, _Z_RIGHT])
 
-    dg = free * scatter(dgz) - jnp.where(mask, dfixed, 0.0)
+    dg = free * scatter(dgz) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
     hll = hess[:, _Z_LEFT, _Z_LEFT]
     hlr = jnp.zeros((n - 1, b, b), x.dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
