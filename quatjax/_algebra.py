@@ -2,9 +2,21 @@
 
 Streaming kernels (`multiply`, `conjugate`, `normalize`) work on the trailing
 axis with component arithmetic that XLA fuses into one loop (no `vmap` of a
-scalar function). benchmarks/ops.py measures them against a jitted `a + b`:
-1.8x (multiply), 0.9x (conjugate), 1.1x (normalize) at 10^6 float64 elements
-on a 2-core CPU, where jaxlie's vmapped compose measured 12.9x.
+scalar function). How the components are addressed matters more than the
+flop count on XLA's CPU backend, where the minor dimension is only 4 wide
+(measured at 10^6 elements against a jitted `a + b`, 2-core CPU, f32/f64):
+
+- `stack` of four component expressions: 1.5-2.5x the floor.
+- `q[..., idx] * sign` (a constant signed permutation per basis element):
+  0.7-1.0x, but its transpose is a scatter: reverse mode 25-70x.
+- explicit `q[..., i:i+1]` slices and `concatenate`: 1.7x (no gain).
+- a `(4, 16)` matrix of signed permutations (one `dot`): 7-10x.
+
+So `_mul` computes its value with the signed permutations and its JVP with
+the stacked form (whose transpose is cheap): 0.7-1.0x forward, 2.5-4x for a
+gradient (it was 2.6-5.5x). `jnp.sum(q * q, -1)` is a reduction over the
+4-wide minor axis (1.6-2.4x for `normalize`); adding the four squared slices
+is 0.8-1.0x.
 """
 
 from __future__ import annotations
@@ -20,7 +32,30 @@ def _split(q: Array):
     return q[..., 0], q[..., 1], q[..., 2], q[..., 3]
 
 
+# p q = p_w q + p_x (i q) + p_y (j q) + p_z (k q), and left multiplication by a
+# basis element is a signed permutation of q's components: (i q) = sign * q[idx].
+_LEFT_IDX = ((1, 0, 3, 2), (2, 3, 0, 1), (3, 2, 1, 0))
+_LEFT_SIGN = ((-1.0, 1.0, -1.0, 1.0), (-1.0, 1.0, 1.0, -1.0), (-1.0, -1.0, 1.0, 1.0))
+
+
+@jax.custom_jvp
 def _mul(p: Array, q: Array) -> Array:
+    """Hamilton product on `(..., 4)` arrays (see the module docstring for the form)."""
+    out = p[..., 0:1] * q
+    for k in range(3):
+        sign = jnp.asarray(_LEFT_SIGN[k], dtype=q.dtype)
+        out = out + p[..., k + 1 : k + 2] * (q[..., _LEFT_IDX[k]] * sign)
+    return out
+
+
+@_mul.defjvp
+def _mul_jvp(primals, tangents):
+    p, q = primals
+    dp, dq = tangents
+    return _mul(p, q), _mul_stacked(dp, q) + _mul_stacked(p, dq)
+
+
+def _mul_stacked(p: Array, q: Array) -> Array:
     pw, px, py, pz = _split(p)
     qw, qx, qy, qz = _split(q)
     return jnp.stack(
@@ -67,7 +102,11 @@ def conjugate(q: ArrayLike) -> Quaternion:
 
 
 def _norm2(q: Array) -> Array:
-    return jnp.sum(q * q, axis=-1)
+    """`|q|^2` over the trailing axis (any width), as a sum of squared slices."""
+    out = q[..., 0] * q[..., 0]
+    for i in range(1, q.shape[-1]):
+        out = out + q[..., i] * q[..., i]
+    return out
 
 
 def norm(q: ArrayLike) -> Scalar:

@@ -64,6 +64,18 @@ def same_dtype(name_a: str, a: Array, name_b: str, b: Array) -> None:
         )
 
 
+def cross(a: Array, b: Array) -> Array:
+    """`a x b` over the trailing axis of `(..., 3)` arrays, from component slices.
+
+    `jnp.cross` permutes with gathers, and its reverse mode transposes them
+    into scatters: `rotate` built on it measured 2.9-4.2x a jitted `a + b` at
+    10^6 elements and 27-42x for its gradient; from slices, 1.1-1.4x and 2.5-2.9x.
+    """
+    ax, ay, az = a[..., 0:1], a[..., 1:2], a[..., 2:3]
+    bx, by, bz = b[..., 0:1], b[..., 1:2], b[..., 2:3]
+    return jnp.concatenate([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def series_threshold(dtype) -> float:
     """Threshold on a *squared* angle below which Taylor series replace closed forms.
 

@@ -7,7 +7,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _norm2
-from ._base import Quaternion, Scalar, Vector, as_float, broadcast_batch, check_last, same_dtype
+from ._base import (
+    Quaternion,
+    Scalar,
+    Vector,
+    as_float,
+    broadcast_batch,
+    check_last,
+    cross,
+    same_dtype,
+)
 from ._conversions import davenport, eigvec_tangent, to_matrix
 from ._expmap import _canon_sign
 
@@ -18,6 +27,8 @@ def rotate(q: ArrayLike, v: ArrayLike) -> Vector:
     For unit `q` this is `q (0, v) q*`; `to_matrix(q) @ v == rotate(q, v)`.
     Computed as `v + w t + u x t` with `t = 2 (u x v) / |q|^2` (`q = (w, u)`), 15
     multiply-adds fewer than two Hamilton products and exact for unnormalised `q`.
+    Components are sliced, not gathered (see `_base.cross`): 1.1-1.4x a jitted
+    `a + b` at 10^6 elements, against 2.9-4.2x with `jnp.cross`.
     """
     q = check_last(q, 4, "q")
     v = check_last(v, 3, "v")
@@ -25,8 +36,8 @@ def rotate(q: ArrayLike, v: ArrayLike) -> Vector:
     broadcast_batch(q=q.shape[:-1], v=v.shape[:-1])
     w = q[..., 0:1]
     u = q[..., 1:]
-    t = jnp.cross(u, v) * (2.0 / _norm2(q))[..., None]
-    return v + w * t + jnp.cross(u, t)
+    t = cross(u, v) * (2.0 / _norm2(q))[..., None]
+    return v + w * t + cross(u, t)
 
 
 def canonicalize(q: ArrayLike) -> Quaternion:
@@ -64,13 +75,13 @@ def from_two_vectors(u: ArrayLike, v: ArrayLike) -> Quaternion:
     nu = jnp.sqrt(jnp.sum(u * u, axis=-1))
     nv = jnp.sqrt(jnp.sum(v * v, axis=-1))
     w = nu * nv + jnp.sum(u * v, axis=-1)
-    axis = jnp.cross(u, v)
+    axis = cross(u, v)
     q = jnp.concatenate([w[..., None], axis], axis=-1)
     # Opposite (or nearly: relative size below eps) vectors: a 180-degree turn.
     eps = jnp.finfo(u.dtype).eps
     opposite = w <= 10 * eps * nu * nv
     e = jnp.eye(3, dtype=u.dtype)[jnp.argmin(jnp.abs(u), axis=-1)]
-    perp = jnp.cross(u, e)
+    perp = cross(u, e)
     q_opp = jnp.concatenate([jnp.zeros_like(w)[..., None], perp], axis=-1)
     q = jnp.where(opposite[..., None], q_opp, q)
     return q * jax.lax.rsqrt(_norm2(q))[..., None]

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._algebra import _conj, _mul
-from .._expmap import _exp_pure
+from . import _soa
 from ._classic import _rel_log
 from ._curve import AbstractCurve, check_times_keys, unflip
 
@@ -41,19 +42,53 @@ class BSpline(AbstractCurve):
     padded: Float[Array, "n+2 4"]  # control points with one phantom at each end
     steps: Float[Array, "n+1 3"]  # W_k = log(P_k-1* P_k), half-angle units
     knot_vector: Float[Array, " n+6"]
+    # Bc_1, Bc_2, Bc_3 on each span as cubics in the local parameter u (power
+    # basis, constant term first), so that a sample evaluates three cubics
+    # instead of the Cox-de Boor recursion (six knot gathers, six divisions).
+    basis: Float[Array, "n-1 3 4"]
 
     def _segment(self, i, u):
-        h = self.times[i + 1] - self.times[i]
-        t = self.times[i] + u * h
-        n = _basis(self.knot_vector, i + 3, t)
-        # cumulative basis: Bc_j = sum_{k >= j} N_k
+        c = self.basis[i]  # (..., 3, 4)
+        # The three factors go through a `fori_loop`, which materialises the running
+        # product between them. Unrolled, XLA's CPU fusion duplicates each level's
+        # four components into the four consumers of the next (the work grows about
+        # 4x per factor: 4, 6 and 28 ms for one, two and three factors, 10^5
+        # samples); the loop measured 8.5 ms against 31 ms unrolled.
+
+        def factor(k, q):
+            ck = jnp.take(c, k, axis=-2)
+            bc = ((ck[..., 3] * u + ck[..., 2]) * u + ck[..., 1]) * u + ck[..., 0]
+            step = _soa.split3(self.steps[i + k])
+            return _soa.mul(q, _soa.exp_pure(_soa.scale(step, bc)))
+
+        return _soa.join(jax.lax.fori_loop(0, 3, factor, _soa.split(self.padded[i])))
+
+
+def _cumulative_basis(knot_vector: Array, times: Array) -> Array:
+    """Power-basis coefficients `(n-1, 3, 4)` of `Bc_1..3` in `u` on every span.
+
+    Within a span the basis functions are cubic polynomials, so their Taylor
+    coefficients at `u = 0` (value and three derivatives by nested `jax.jvp`)
+    are the exact power-basis coefficients.
+    """
+    span = jnp.arange(times.shape[0] - 1)
+    h = jnp.diff(times)
+
+    def cumulative(u):
+        n = _basis(knot_vector, span + 3, times[:-1] + u * h)
         c3 = n[3]
         c2 = n[2] + c3
-        c1 = n[1] + c2
-        q = self.padded[i]
-        for c, k in ((c1, 1), (c2, 2), (c3, 3)):
-            q = _mul(q, _exp_pure(c[..., None] * self.steps[i + k - 1]))
-        return q
+        return jnp.stack([n[1] + c2, c2, c3], axis=-1)  # (n-1, 3)
+
+    def derivative(f):
+        return lambda u: jax.jvp(f, (u,), (jnp.ones_like(u),))[1]
+
+    u0 = jnp.zeros_like(h)
+    d1 = derivative(cumulative)
+    d2 = derivative(d1)
+    d3 = derivative(d2)
+    coeffs = [cumulative(u0), d1(u0), d2(u0) / 2.0, d3(u0) / 6.0]
+    return jnp.stack(coeffs, axis=-1)
 
 
 def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
@@ -82,4 +117,5 @@ def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
     k = jnp.arange(1, 4, dtype=knots.dtype)
     knot_vector = jnp.concatenate([knots[0] - h0 * k[::-1], knots, knots[-1] + h1 * k])
     steps = _rel_log(padded[:-1], padded[1:])
-    return BSpline(knots, control, padded, steps, knot_vector)
+    basis = _cumulative_basis(knot_vector, knots)
+    return BSpline(knots, control, padded, steps, knot_vector, basis)

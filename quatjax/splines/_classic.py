@@ -7,17 +7,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._algebra import _conj, _mul
 from .._expmap import _exp_pure, _log_unit_vec
+from . import _soa
 from ._curve import AbstractCurve, check_times_keys, unflip
 
 
 def _rel_log(a: Array, b: Array) -> Array:
     """Vector part of `log(a* b)` (half-angle units): the body-frame step from a to b."""
     return _log_unit_vec(_mul(_conj(a), b))
-
-
-def _geodesic(a: Array, b: Array, u: Array) -> Array:
-    """`a (a* b)^u`: slerp *without* the shorter-arc flip (the curve code keeps signs)."""
-    return _mul(a, _exp_pure(u[..., None] * _rel_log(a, b)))
 
 
 def _key_tangents(times: Array, keys: Array) -> Array:
@@ -47,7 +43,8 @@ class PiecewiseSlerp(AbstractCurve):
     steps: Float[Array, "n-1 3"]  # log(q_i* q_i+1), half-angle units
 
     def _segment(self, i, u):
-        return _mul(self.keys[i], _exp_pure(u[..., None] * self.steps[i]))
+        step = _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i]), u))
+        return _soa.join(_soa.mul(_soa.split(self.keys[i]), step))
 
 
 def piecewise_slerp(times: ArrayLike, keys: ArrayLike) -> PiecewiseSlerp:
@@ -73,9 +70,11 @@ class Squad(AbstractCurve):
     inner_steps: Float[Array, "n-1 3"]
 
     def _segment(self, i, u):
-        outer = _mul(self.keys[i], _exp_pure(u[..., None] * self.outer_steps[i]))
-        inner = _mul(self.outgoing[i], _exp_pure(u[..., None] * self.inner_steps[i]))
-        return _geodesic(outer, inner, 2.0 * u * (1.0 - u))
+        outer = _soa.exp_pure(_soa.scale(_soa.split3(self.outer_steps[i]), u))
+        inner = _soa.exp_pure(_soa.scale(_soa.split3(self.inner_steps[i]), u))
+        outer = _soa.mul(_soa.split(self.keys[i]), outer)
+        inner = _soa.mul(_soa.split(self.outgoing[i]), inner)
+        return _soa.join(_soa.geodesic(outer, inner, 2.0 * u * (1.0 - u)))
 
 
 def squad(times: ArrayLike, keys: ArrayLike) -> Squad:
@@ -116,16 +115,19 @@ class CatmullRom(AbstractCurve):
     times: Float[Array, " n"]
     keys: Float[Array, "n 4"]
     control: Float[Array, "n-1 2 4"]  # the two inner Bezier points of each segment
+    # log(p0* p1), log(p1* p2), log(p2* p3) per segment: the first De Casteljau
+    # level needs only exponentials.
+    steps: Float[Array, "n-1 3 3"]
 
-    # Precomputing the three first-level logarithms per segment (so that level needs
-    # only exponentials) did not change the sampling time measurably (40 ms for 1e5
-    # samples either way): the three runtime slerps of levels two and three dominate.
     def _segment(self, i, u):
-        p0, p3 = self.keys[i], self.keys[i + 1]
-        p1, p2 = self.control[i, 0], self.control[i, 1]
-        a, b, c = _geodesic(p0, p1, u), _geodesic(p1, p2, u), _geodesic(p2, p3, u)
-        d, e = _geodesic(a, b, u), _geodesic(b, c, u)
-        return _geodesic(d, e, u)
+        points = (self.keys[i], self.control[i, 0], self.control[i, 1])
+        level = [
+            _soa.mul(_soa.split(p), _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i, k]), u)))
+            for k, p in enumerate(points)
+        ]
+        while len(level) > 1:
+            level = [_soa.geodesic(a, b, u) for a, b in zip(level[:-1], level[1:], strict=True)]
+        return _soa.join(level[0])
 
 
 def catmull_rom(times: ArrayLike, keys: ArrayLike) -> CatmullRom:
@@ -145,4 +147,5 @@ def catmull_rom(times: ArrayLike, keys: ArrayLike) -> CatmullRom:
     v = _key_tangents(times, keys)
     p1 = _mul(keys[:-1], _exp_pure(v[:-1] * h / 3.0))
     p2 = _mul(keys[1:], _exp_pure(-v[1:] * h / 3.0))
-    return CatmullRom(times, keys, jnp.stack([p1, p2], axis=1))
+    steps = jnp.stack([_rel_log(keys[:-1], p1), _rel_log(p1, p2), _rel_log(p2, keys[1:])], axis=1)
+    return CatmullRom(times, keys, jnp.stack([p1, p2], axis=1), steps)

@@ -1,0 +1,84 @@
+"""Quaternion algebra on component arrays, for evaluating curves at many samples.
+
+A curve sample chains several products, exponentials and logarithms (De
+Casteljau's Catmull-Rom: six slerps). On `(..., 4)` arrays every step splits
+and re-joins the 4-wide minor axis, and XLA's CPU fusion recomputes fused
+producers once per component it reads. Here a quaternion is a tuple of four
+same-shaped arrays `(w, x, y, z)` (a vector: three), so the whole chain is one
+elementwise loop and each value is computed once. Measured on 10^5 samples
+of a 100-key Catmull-Rom curve (float64, 2-core CPU): 39 ms on `(..., 4)`
+arrays with the stacked Hamilton product, 96-120 ms with the signed-permutation
+one of `_algebra._mul`, 22-26 ms here.
+
+The removable singularities use the same gradient-safe helpers as
+`quatjax._expmap` (`_sinc_cos`, `_atan_ratio`), so values and derivatives of
+every order agree with the array functions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .._expmap import _atan_ratio, _sinc_cos
+
+Q = tuple[Array, Array, Array, Array]
+V = tuple[Array, Array, Array]
+
+
+def split(q: Array) -> Q:
+    """`(..., 4)` -> four `(...)` arrays."""
+    return q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+
+
+def split3(v: Array) -> V:
+    return v[..., 0], v[..., 1], v[..., 2]
+
+
+def join(q: Q) -> Array:
+    return jnp.stack(q, axis=-1)
+
+
+def mul(p: Q, q: Q) -> Q:
+    """Hamilton product `p q`."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
+def conj_mul(p: Q, q: Q) -> Q:
+    """`p* q` without forming `p*`."""
+    pw, px, py, pz = p
+    return mul((pw, -px, -py, -pz), q)
+
+
+def scale(v: V, s: Array) -> V:
+    return v[0] * s, v[1] * s, v[2] * s
+
+
+def exp_pure(v: V) -> Q:
+    """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`."""
+    x, y, z = v
+    sinc, cos = _sinc_cos(x * x + y * y + z * z)
+    return cos, x * sinc, y * sinc, z * sinc
+
+
+def log_unit(q: Q) -> V:
+    """Vector part of `log(q / |q|)`; `pi` along `x` on the negative real axis."""
+    w, x, y, z = q
+    m2 = x * x + y * y + z * z
+    neg_real = (m2 == 0) & (w < 0)
+    coef = jnp.where(neg_real, 0.0, _atan_ratio(m2, w))
+    return jnp.where(neg_real, math.pi, x * coef), y * coef, z * coef
+
+
+def geodesic(a: Q, b: Q, u: Array) -> Q:
+    """`a (a* b)^u`, following the signs as given (no shorter-arc flip)."""
+    return mul(a, exp_pure(scale(log_unit(conj_mul(a, b)), u)))
