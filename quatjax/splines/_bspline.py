@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from .. import _soa
 from .._algebra import _conj, _mul
-from . import _soa
 from ._classic import _rel_log
 from ._curve import AbstractCurve, check_times_keys, unflip
 

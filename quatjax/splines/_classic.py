@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from .. import _soa
 from .._algebra import _conj, _mul
 from .._expmap import _exp_pure, _log_unit_vec
-from . import _soa
 from ._curve import AbstractCurve, check_times_keys, unflip
 
 

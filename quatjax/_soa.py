@@ -1,14 +1,20 @@
-"""Quaternion algebra on component arrays, for evaluating curves at many samples.
+"""Quaternion algebra on component arrays, for evaluating long chains at many points.
 
 A curve sample chains several products, exponentials and logarithms (De
 Casteljau's Catmull-Rom: six slerps). On `(..., 4)` arrays every step splits
 and re-joins the 4-wide minor axis, and XLA's CPU fusion recomputes fused
 producers once per component it reads. Here a quaternion is a tuple of four
-same-shaped arrays `(w, x, y, z)` (a vector: three), so the whole chain is one
-elementwise loop and each value is computed once. Measured on 10^5 samples
-of a 100-key Catmull-Rom curve (float64, 2-core CPU): 39 ms on `(..., 4)`
-arrays with the stacked Hamilton product, 96-120 ms with the signed-permutation
-one of `_algebra._mul`, 22-26 ms here.
+same-shaped arrays `(w, x, y, z)` (a vector: three), joined once at the end.
+Measured on 10^5 samples of a 100-key Catmull-Rom curve (float64, 2-core CPU):
+39 ms on `(..., 4)` arrays with the stacked Hamilton product, 96-120 ms with the
+signed-permutation one of `_algebra._mul`, 17-26 ms here; `slerp` at 10^6
+elements: 21-31x a jitted `a + b` against 31-46x.
+
+XLA still duplicates a fused product into each of its four consumers, so a
+chain of three or more dependent products can grow about 4x per product
+(`splines._bspline` breaks its chain with a `fori_loop` for that reason).
+For a single op the final `stack` costs more than it saves: `to_matrix`,
+`log`, `to_rotvec` and `from_rotvec` measured 1.3-1.7x slower this way.
 
 The removable singularities use the same gradient-safe helpers as
 `quatjax._expmap` (`_sinc_cos`, `_atan_ratio`), so values and derivatives of
@@ -22,7 +28,7 @@ import math
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from .._expmap import _atan_ratio, _sinc_cos
+from ._expmap import _atan_ratio, _sinc_cos
 
 Q = tuple[Array, Array, Array, Array]
 V = tuple[Array, Array, Array]
