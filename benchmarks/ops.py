@@ -5,7 +5,10 @@ the same data, in numpy-quaternion, SciPy (`Rotation`), jaxlie and fastquat wher
 they have it; the floor is a jitted `a + b` over the same bytes (two `(N, 4)`
 arrays in, one out). Times are medians; ratios are to the floor. Also: the
 dispatch cost of one jitted single-quaternion op against SciPy's per-call cost,
-and compile times. Prints Markdown, writes `benchmarks/results/ops.json`.
+compile times, and (unless `--no-splines`) curve sampling and minimal-acceleration
+fitting against SciPy's `RotationSpline` (the functions of `benchmarks/splines.py`,
+which has the full spline benchmark: 10^4 keys, batches, energies, motion capture).
+Prints Markdown, writes `benchmarks/results/ops.json`.
 
     python benchmarks/ops.py [--sizes 1000 100000 1000000 10000000] [--dtypes float32 float64]
 """
@@ -250,6 +253,7 @@ def main() -> None:
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--markdown", action="store_true", help="print the tables of the last run")
+    parser.add_argument("--no-splines", action="store_true", help="skip sampling and fitting")
     parser.add_argument(
         "--merge", nargs="+", metavar="JSON", help="merge the rows of earlier runs into ops.json"
     )
@@ -296,6 +300,11 @@ def main() -> None:
             save(results)  # a long run that is cut short keeps what it measured
     results["dispatch"] = dispatch_overhead()
     results["compile_s"] = compile_times()
+    if not args.no_splines:
+        import splines  # benchmarks/splines.py, next to this file
+
+        results["sampling"] = splines.bench_sampling(args.repeat)
+        results["fit"] = splines.bench_fit([10, 100, 1000], args.repeat)
     save(results)
     print(markdown(results))
 
@@ -339,6 +348,24 @@ def markdown(results) -> str:
     lines.append(
         "Compile times (s, N = 1000): " + ", ".join(f"{k} {v:.2f}" for k, v in c.items()) + "."
     )
+    if "sampling" in results:
+        lines.append("\nSampling 10^5 times on a 100-key curve, float64 (SciPy `RotationSpline`):")
+        lines.append("\n| curve | quatjax (ms) | SciPy (ms) | speed-up |")
+        lines.append("| --- | ---: | ---: | ---: |")
+        for r in results["sampling"]:
+            lines.append(
+                f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |"
+            )
+        lines.append("\nMinimal-acceleration fit, 60-degree steps (SciPy: `RotationSpline`):\n")
+        lines.append(
+            "| keys | quatjax (ms) | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
+            "| ---: | ---: | ---: | ---: | ---: |"
+        )
+        for r in results["fit"]:
+            lines.append(
+                f"| {r['n']} | {r['quatjax_ms']:.1f} | {r['compile_s']:.1f} | "
+                f"{r['scipy_ms']:.2f} | {r['ratio']:.0f}x |"
+            )
     return "\n".join(lines)
 
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
-from ._base import Quaternion, Scalar, broadcast_batch, check_last, same_dtype
+from ._base import Quaternion, Scalar, broadcast_batch, check_last, safe_sqrt, same_dtype
 
 
 def _split(q: Array):
@@ -114,10 +114,7 @@ def norm(q: ArrayLike) -> Scalar:
 
     The gradient at `q = 0` is the zero subgradient (not NaN).
     """
-    q = check_last(q, 4, "q")
-    n2 = _norm2(q)
-    zero = n2 == 0
-    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
+    return safe_sqrt(_norm2(check_last(q, 4, "q")))
 
 
 def normalize(q: ArrayLike) -> Quaternion:

@@ -64,6 +64,16 @@ def same_dtype(name_a: str, a: Array, name_b: str, b: Array) -> None:
         )
 
 
+def safe_sqrt(n2: Array) -> Array:
+    """`sqrt(n2)` for `n2 >= 0` whose derivative at `n2 = 0` is zero, not NaN.
+
+    The "double where": `sqrt` is never evaluated at 0, so its infinite slope
+    there cannot reach the gradient (norms, hypotenuses, lengths of vector parts).
+    """
+    zero = n2 == 0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
+
+
 def cross(a: Array, b: Array) -> Array:
     """`a x b` over the trailing axis of `(..., 3)` arrays, from component slices.
 

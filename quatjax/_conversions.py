@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _mul, _norm2, _split
-from ._base import Matrix, Quaternion, Vector, check_last, check_matrix
+from ._base import Matrix, Quaternion, Vector, check_last, check_matrix, safe_sqrt
 
 
 def to_matrix(q: ArrayLike) -> Matrix:
@@ -207,12 +207,6 @@ def from_euler(angles: ArrayLike, seq: str, degrees: bool = False) -> Quaternion
     return _mul(q1, _mul(q2, q3))
 
 
-def _safe_hypot(a: Array, b: Array) -> Array:
-    n2 = a * a + b * b
-    zero = n2 == 0
-    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
-
-
 def to_euler(q: ArrayLike, seq: str, degrees: bool = False) -> Vector:
     """Euler angles `(..., 3)` of `q` for any of the 24 sequences, matching SciPy.
 
@@ -241,7 +235,7 @@ def to_euler(q: ArrayLike, seq: str, degrees: bool = False) -> Vector:
         a, b, c, d = w - v[j], v[i] + v[k] * sign, v[j] + w, v[k] * sign - v[i]
 
     eps = 1e-7 if q.dtype == jnp.float64 else 1e-6
-    middle = 2.0 * jnp.arctan2(_safe_hypot(c, d), _safe_hypot(a, b))
+    middle = 2.0 * jnp.arctan2(safe_sqrt(c * c + d * d), safe_sqrt(a * a + b * b))
     case1 = jnp.abs(middle) <= eps
     case2 = jnp.abs(middle - math.pi) <= eps
     regular = ~(case1 | case2)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _conj, _mul, _norm2, _pair, _split
-from ._base import Quaternion, Scalar, Vector, check_last, series_threshold
+from ._base import Quaternion, Scalar, Vector, check_last, safe_sqrt, series_threshold
 
 
 def _sinc_cos(m2: Array) -> tuple[Array, Array]:
@@ -35,7 +35,7 @@ def _sinc_cos(m2: Array) -> tuple[Array, Array]:
 
 def _exp_pure(v: Array) -> Array:
     """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`, a unit quaternion."""
-    sinc, cos = _sinc_cos(jnp.sum(v * v, axis=-1))
+    sinc, cos = _sinc_cos(_norm2(v))
     return jnp.concatenate([cos[..., None], v * sinc[..., None]], axis=-1)
 
 
@@ -66,7 +66,7 @@ def _log_unit_vec(q: Array) -> Array:
     """
     w = q[..., 0]
     v = q[..., 1:]
-    m2 = jnp.sum(v * v, axis=-1)
+    m2 = _norm2(v)
     coef = _atan_ratio(m2, w)
     neg_real = (m2 == 0) & (w < 0)
     out = v * jnp.where(neg_real, 0.0, coef)[..., None]
@@ -147,12 +147,6 @@ def to_rotvec(q: ArrayLike) -> Vector:
     return 2.0 * _log_unit_vec(q)
 
 
-def _safe_norm3(v: Array) -> Array:
-    n2 = jnp.sum(v * v, axis=-1)
-    zero = n2 == 0
-    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, n2)))
-
-
 def angle(q: ArrayLike) -> Scalar:
     """Rotation angle in `[0, pi]`: `2 atan2(|v|, |w|)`.
 
@@ -161,7 +155,7 @@ def angle(q: ArrayLike) -> Scalar:
     identity and its gradient there is exactly zero.
     """
     q = check_last(q, 4, "q")
-    return 2.0 * jnp.arctan2(_safe_norm3(q[..., 1:]), jnp.abs(q[..., 0]))
+    return 2.0 * jnp.arctan2(safe_sqrt(_norm2(q[..., 1:])), jnp.abs(q[..., 0]))
 
 
 def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
@@ -172,7 +166,7 @@ def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
     """
     p, q = _pair(p, q)
     r = _mul(_conj(p), q)
-    return 2.0 * jnp.arctan2(_safe_norm3(r[..., 1:]), jnp.abs(r[..., 0]))
+    return 2.0 * jnp.arctan2(safe_sqrt(_norm2(r[..., 1:])), jnp.abs(r[..., 0]))
 
 
 def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
@@ -183,7 +177,7 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     """
     axis = check_last(axis, 3, "axis")
     angle = jnp.asarray(angle, dtype=axis.dtype)
-    n = axis / _safe_norm3(axis)[..., None]
+    n = axis / safe_sqrt(_norm2(axis))[..., None]
     half = 0.5 * angle
     cos, sin = jnp.cos(half), jnp.sin(half)
     cos, sin = jnp.broadcast_arrays(cos, sin)
@@ -198,7 +192,7 @@ def to_axis_angle(q: ArrayLike) -> tuple[Vector, Scalar]:
     q = check_last(q, 4, "q")
     q = q * _canon_sign(q)[..., None]
     v = q[..., 1:]
-    m = _safe_norm3(v)
+    m = safe_sqrt(_norm2(v))
     zero = m == 0
     axis = v / jnp.where(zero, 1.0, m)[..., None]
     ex = jnp.asarray([1.0, 0.0, 0.0], dtype=q.dtype)

@@ -80,7 +80,10 @@ def test_gradients_by_implicit_differentiation_match_differences():
     args = (jnp.asarray(keys), jnp.asarray(times), v0)
     grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
     rng = np.random.default_rng(0)
-    h = 1e-5
+    # The solve ends within ~1e-11 of the optimum, differently for each perturbed
+    # input, so differences at h = 1e-5 carry ~2e-6 of noise (measured) while the
+    # truncation error at h = 1e-4 is ~1e-8 relative: agreement 1e-7 to 1e-9.
+    h = 1e-4
     for i in range(3):
         d = rng.normal(size=args[i].shape)
         plus = [a + h * d if j == i else a for j, a in enumerate(args)]

@@ -16,18 +16,26 @@ def _rel_log(a: Array, b: Array) -> Array:
     return _log_unit_vec(_mul(_conj(a), b))
 
 
-def _key_tangents(times: Array, keys: Array) -> Array:
+def _key_steps(keys: Array) -> tuple[Array, Array]:
+    """`L+_i = log(q_i* q_i+1)` in frame `i` and `-log(q_i+1* q_i)` in frame `i+1`, `(n-1, 3)`.
+
+    For unit keys the two are equal (a rotation leaves its axis fixed); both are
+    kept because they are computed from different products and round differently.
+    """
+    return _rel_log(keys[:-1], keys[1:]), -_rel_log(keys[1:], keys[:-1])
+
+
+def _key_tangents(times: Array, keys: Array, steps=None) -> Array:
     """Catmull-Rom body-frame tangents `V_i` at the keys (half-angle units per second).
 
     Interior: the three-point derivative for unequal intervals,
     `V = [h0 L+/h1 + h1 (-L-)/h0] / (h0 + h1)` with `L+ = log(q_i* q_i+1)`,
     `L- = log(q_i* q_i-1)`, `h0`, `h1` the intervals before and after key `i`;
     it reduces to Shoemake's `(L+ - L-)/2h` for equal intervals. Ends: the chord
-    rate of the end segment.
+    rate of the end segment. `steps`: `_key_steps(keys)`, if already computed.
     """
     h = jnp.diff(times)
-    fwd = _rel_log(keys[:-1], keys[1:])  # (n-1, 3): step i -> i+1 in frame i
-    bwd = -_rel_log(keys[1:], keys[:-1])  # (n-1, 3): -log(q_{i+1}* q_i), frame i+1
+    fwd, bwd = _key_steps(keys) if steps is None else steps
     if keys.shape[0] == 2:
         return jnp.stack([fwd[0] / h[0], bwd[0] / h[0]])
     h0, h1 = h[:-1, None], h[1:, None]
@@ -96,9 +104,8 @@ def squad(times: ArrayLike, keys: ArrayLike) -> Squad:
     times, keys = check_times_keys(times, keys)
     keys = unflip(keys)
     h = jnp.diff(times)[:, None]
-    v = _key_tangents(times, keys)
-    fwd = _rel_log(keys[:-1], keys[1:])
-    bwd = -_rel_log(keys[1:], keys[:-1])
+    fwd, bwd = _key_steps(keys)
+    v = _key_tangents(times, keys, (fwd, bwd))
     # outgoing at keys 0..n-2 uses the next interval; incoming at 1..n-1 the previous.
     xa = 0.5 * (v[:-1] * h - fwd)
     xb = 0.5 * (bwd - v[1:] * h)
