@@ -65,6 +65,35 @@ def median_time(fn, repeat: int, budget_s: float = 2.0, min_repeat: int = 3) -> 
     return statistics.median(out)
 
 
+def paired_ratio(fn, floor, repeat: int, budget_s: float = 2.0) -> tuple[float, float]:
+    """Median time of `fn` and median of its per-run ratios to `floor`, run alternately.
+
+    On a shared machine the load drifts within a run; timing the floor next to every
+    run of `fn` cancels the drift that a single floor measurement would fold into
+    every ratio (in one such run, f64 `multiply` read 0.9x and 2.9x the floor).
+    """
+    t0 = time.perf_counter()
+    fn()
+    t1 = time.perf_counter()
+    floor()
+    t2 = time.perf_counter()
+    if t1 - t0 > 4 * budget_s:  # seconds per call (peers at 10^7): the warm-up run counts
+        return t1 - t0, (t1 - t0) / (t2 - t1)
+    times, ratios = [], []
+    start = time.perf_counter()
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        floor()
+        t1 = time.perf_counter()
+        fn()
+        t2 = time.perf_counter()
+        times.append(t2 - t1)
+        ratios.append((t2 - t1) / (t1 - t0))
+        if time.perf_counter() - start > budget_s and len(times) >= 3:
+            break
+    return statistics.median(times), statistics.median(ratios)
+
+
 def block(f):
     return lambda: jax.block_until_ready(f())
 
@@ -254,6 +283,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--markdown", action="store_true", help="print the tables of the last run")
     parser.add_argument("--no-splines", action="store_true", help="skip sampling and fitting")
+    parser.add_argument("--ops", nargs="+", choices=OPS, default=list(OPS), help="ops to time")
     parser.add_argument(
         "--merge", nargs="+", metavar="JSON", help="merge the rows of earlier runs into ops.json"
     )
@@ -263,7 +293,9 @@ def main() -> None:
         for path in args.merge:
             with open(path) as f:
                 runs.append(json.load(f))
-        merged = {**runs[0], "rows": [r for run in runs for r in run["rows"]]}
+        # a later run's row for the same (dtype, n, op) replaces an earlier one
+        rows = {(r["dtype"], r["n"], r["op"]): r for run in runs for r in run["rows"]}
+        merged = {**runs[0], "rows": sorted(rows.values(), key=lambda r: OPS.index(r["op"]))}
         for run in runs[1:]:
             merged.update({k: v for k, v in run.items() if k != "rows"})
         save(merged)
@@ -282,16 +314,21 @@ def main() -> None:
             d = data(n, dtype)
             a, b = jnp.asarray(d["p"]), jnp.asarray(d["q"])
             add = jax.jit(lambda x, y: x + y)
-            floor = median_time(block(lambda a=a, b=b: add(a, b)), args.repeat)
+            floor_fn = block(lambda a=a, b=b: add(a, b))
+            floor = median_time(floor_fn, args.repeat)
             ours = quatjax_ops(d)
             peers = peer_ops(d, dtype)
-            for op in OPS:
+            for op in args.ops:
                 f, fargs = ours[op]
-                t_q = median_time(block(lambda f=f, fargs=fargs: f(*fargs)), args.repeat)
+                fn = block(lambda f=f, fargs=fargs: f(*fargs))
+                t_q, r_q = paired_ratio(fn, floor_fn, args.repeat)
                 row = {"dtype": dtype, "n": n, "op": op, "floor_s": floor, "quatjax_s": t_q}
+                row["quatjax_ratio"] = r_q
                 for peer, fn in peers[op].items():
                     try:
-                        row[f"{peer}_s"] = median_time(fn, args.repeat)
+                        row[f"{peer}_s"], row[f"{peer}_ratio"] = paired_ratio(
+                            fn, floor_fn, args.repeat
+                        )
                     except Exception as err:  # a peer's own bug: record it, keep going
                         row[f"{peer}_error"] = f"{type(err).__name__}: {str(err)[:120]}"
                         results.setdefault("peer_errors", {})[f"{peer} {op}"] = row[f"{peer}_error"]
@@ -320,7 +357,8 @@ def save(results) -> None:
 def markdown(results) -> str:
     peers = ["numpy-quaternion", "SciPy", "jaxlie", "fastquat"]
     lines = [
-        f"Machine: {results['machine']}. Ratios to the floor (jitted `a + b`); lower is better.\n"
+        f"Machine: {results['machine']}. Ratios to the floor (jitted `a + b`, timed next to "
+        "every run; medians); lower is better.\n"
     ]
     for dtype in sorted({r["dtype"] for r in results["rows"]}):
         for n in sorted({r["n"] for r in results["rows"] if r["dtype"] == dtype}):
@@ -329,10 +367,11 @@ def markdown(results) -> str:
             lines.append("| op | quatjax | " + " | ".join(peers) + " |")
             lines.append("| --- | ---: |" + " ---: |" * len(peers))
             for r in rows:
-                cells = [f"{r['quatjax_s'] / r['floor_s']:.2f}"]
-                for peer in peers:
-                    t = r.get(f"{peer}_s")
-                    cells.append("" if t is None else f"{t / r['floor_s']:.2f}")
+                cells = []
+                for who in ["quatjax", *peers]:
+                    t = r.get(f"{who}_s")
+                    ratio = r.get(f"{who}_ratio", None if t is None else t / r["floor_s"])
+                    cells.append("" if ratio is None else f"{ratio:.2f}")
                 lines.append(f"| {r['op']} | " + " | ".join(cells) + " |")
     for what, err in results.get("peer_errors", {}).items():
         lines.append(f"\n(failed in the peer, left blank: {what}: {err})")

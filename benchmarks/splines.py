@@ -69,19 +69,38 @@ def scipy_energy(spline, times, samples=100001) -> float:
 
 
 def bench_sampling(repeat: int):
+    """Each curve and SciPy's `RotationSpline.__call__` timed in alternating blocks of
+    three calls, keeping the last two of each block: both run warm (a quatjax call
+    straight after a SciPy call, whose temporaries evict the caches, measured 2-3x
+    slower than in steady state), and load drifting during the run hits both."""
     times, keys = walk(100, 60, seed=0)
     t = np.sort(np.random.default_rng(1).uniform(times[0], times[-1], 100_000))
     sp = RotationSpline(times, Rotation.from_quat(keys, scalar_first=True))
-    t_scipy = median_time(lambda: sp(t), repeat)
     tj = jnp.asarray(t)
+
+    def warm_block(fn, out):
+        for k in range(3):
+            t0 = time.perf_counter()
+            fn()
+            if k:
+                out.append(time.perf_counter() - t0)
+
     rows = []
     for name, build in {**CURVES, "B-spline": qs.bspline}.items():
         curve = build(jnp.asarray(times), jnp.asarray(keys))
         sample = eqx.filter_jit(lambda c, t: c(t))
-        jax.block_until_ready(sample(curve, tj))
-        tq = median_time(lambda c=curve: jax.block_until_ready(sample(c, tj)), repeat)
+        ours, theirs = [], []
+        for _ in range(max(repeat // 2, 3)):
+            warm_block(lambda: sp(t), theirs)
+            warm_block(lambda c=curve: jax.block_until_ready(sample(c, tj)), ours)
+        t_ours, t_theirs = statistics.median(ours), statistics.median(theirs)
         rows.append(
-            {"curve": name, "ms": tq * 1e3, "scipy_ms": t_scipy * 1e3, "speedup": t_scipy / tq}
+            {
+                "curve": name,
+                "ms": t_ours * 1e3,
+                "scipy_ms": t_theirs * 1e3,
+                "speedup": t_theirs / t_ours,
+            }
         )
     return rows
 

@@ -35,7 +35,9 @@ def _sinc_cos(m2: Array) -> tuple[Array, Array]:
 
 def _exp_pure(v: Array) -> Array:
     """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`, a unit quaternion."""
-    sinc, cos = _sinc_cos(_norm2(v))
+    # `jnp.sum`, not `_norm2`'s sum of slices: inside the minimal-acceleration fit's
+    # forward-mode Jacobians the slices made a 1000-key fit 1.9 s instead of 0.9 s.
+    sinc, cos = _sinc_cos(jnp.sum(v * v, axis=-1))
     return jnp.concatenate([cos[..., None], v * sinc[..., None]], axis=-1)
 
 
@@ -66,7 +68,7 @@ def _log_unit_vec(q: Array) -> Array:
     """
     w = q[..., 0]
     v = q[..., 1:]
-    m2 = _norm2(v)
+    m2 = jnp.sum(v * v, axis=-1)
     coef = _atan_ratio(m2, w)
     neg_real = (m2 == 0) & (w < 0)
     out = v * jnp.where(neg_real, 0.0, coef)[..., None]
