@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import _soa
@@ -64,31 +65,27 @@ class BSpline(AbstractCurve):
         return _soa.join(jax.lax.fori_loop(0, 3, factor, _soa.split(self.padded[i])))
 
 
+# Power-basis coefficients of the cubic through the values at u = 0, 1/3, 2/3, 1:
+# the inverse of that Vandermonde matrix (condition number ~100, so ~1e-14 error).
+_NODES = np.array([0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0])
+_FROM_VALUES = np.linalg.inv(np.vander(_NODES, 4, increasing=True))
+
+
 def _cumulative_basis(knot_vector: Array, times: Array) -> Array:
     """Power-basis coefficients `(n-1, 3, 4)` of `Bc_1..3` in `u` on every span.
 
-    Within a span the basis functions are cubic polynomials, so their Taylor
-    coefficients at `u = 0` (value and three derivatives by nested `jax.jvp`)
-    are the exact power-basis coefficients.
+    Within a span the basis functions are cubic polynomials, so the cubic through
+    their values at four points is exact. (Taylor coefficients by nested `jax.jvp`
+    give the same numbers but cost 2-4 s on a first, eager call.)
     """
-    span = jnp.arange(times.shape[0] - 1)
-    h = jnp.diff(times)
-
-    def cumulative(u):
-        n = _basis(knot_vector, span + 3, times[:-1] + u * h)
-        c3 = n[3]
-        c2 = n[2] + c3
-        return jnp.stack([n[1] + c2, c2, c3], axis=-1)  # (n-1, 3)
-
-    def derivative(f):
-        return lambda u: jax.jvp(f, (u,), (jnp.ones_like(u),))[1]
-
-    u0 = jnp.zeros_like(h)
-    d1 = derivative(cumulative)
-    d2 = derivative(d1)
-    d3 = derivative(d2)
-    coeffs = [cumulative(u0), d1(u0), d2(u0) / 2.0, d3(u0) / 6.0]
-    return jnp.stack(coeffs, axis=-1)
+    span = jnp.arange(times.shape[0] - 1)[:, None]
+    h = jnp.diff(times)[:, None]
+    u = jnp.asarray(_NODES, times.dtype)
+    n = _basis(knot_vector, span + 3, times[:-1, None] + u * h)  # 4 x (n-1, 4)
+    c3 = n[3]
+    c2 = n[2] + c3
+    values = jnp.stack([n[1] + c2, c2, c3], axis=1)  # (n-1, 3, 4 nodes)
+    return values @ jnp.asarray(_FROM_VALUES.T, times.dtype)
 
 
 def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
