@@ -77,9 +77,10 @@ def safe_sqrt(n2: Array) -> Array:
 def cross(a: Array, b: Array) -> Array:
     """`a x b` over the trailing axis of `(..., 3)` arrays, from component slices.
 
-    `jnp.cross` permutes with gathers, and its reverse mode transposes them
-    into scatters: `rotate` built on it measured 2.9-4.2x a jitted `a + b` at
-    10^6 elements and 27-42x for its gradient; from slices, 1.1-1.4x and 2.5-2.9x.
+    `jnp.cross` permutes with gathers, and its reverse mode transposes them into
+    scatters: a `rotate` built from two `jnp.cross` measured 2.9-4.2x a jitted
+    `a + b` at 10^6 elements and 27-42x for its gradient; from two of these,
+    3.1-3.6x and 8.5-12x (which is why `rotate` itself is written out in components).
     """
     ax, ay, az = a[..., 0:1], a[..., 1:2], a[..., 2:3]
     bx, by, bz = b[..., 0:1], b[..., 1:2], b[..., 2:3]
