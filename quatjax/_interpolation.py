@@ -64,14 +64,10 @@ def slerp(p: ArrayLike, q: ArrayLike, t: ArrayLike, shortest: bool = True) -> Qu
     # against 31-46x on `(..., 4)` arrays (float32/float64, 2-core CPU, measured).
     ps, qs = _soa.split(p), _soa.split(q)
     if shortest:
-        d = ps[0] * qs[0] + ps[1] * qs[1] + ps[2] * qs[2] + ps[3] * qs[3]
-        sign = jnp.where(d < 0, -1.0, 1.0).astype(p.dtype)
+        sign = jnp.where(_soa.dot(ps, qs) < 0, -1.0, 1.0).astype(p.dtype)
         qs = tuple(sign * c for c in qs)
     # q p^-1 = q p* / |p|^2; the log of its unit part is scale-free.
-    pw, px, py, pz = ps
-    r = _soa.mul(qs, (pw, -px, -py, -pz))
-    n2p = pw * pw + px * px + py * py + pz * pz
-    n2q = qs[0] * qs[0] + qs[1] * qs[1] + qs[2] * qs[2] + qs[3] * qs[3]
-    scale = (n2q / n2p) ** (0.5 * t)
+    r = _soa.mul(qs, _soa.conj(ps))
+    scale = (_soa.dot(qs, qs) / _soa.dot(ps, ps)) ** (0.5 * t)
     step = _soa.exp_pure(_soa.scale(_soa.log_unit(r), t))
     return _soa.join(tuple(scale * c for c in _soa.mul(step, ps)))

@@ -47,6 +47,18 @@ def join(q: Q) -> Array:
     return jnp.stack(q, axis=-1)
 
 
+def dot(a: tuple[Array, ...], b: tuple[Array, ...]) -> Array:
+    """Sum of componentwise products (quaternions or vectors)."""
+    out = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:], strict=True):
+        out = out + x * y
+    return out
+
+
+def conj(q: Q) -> Q:
+    return q[0], -q[1], -q[2], -q[3]
+
+
 def mul(p: Q, q: Q) -> Q:
     """Hamilton product `p q`."""
     pw, px, py, pz = p
@@ -60,9 +72,8 @@ def mul(p: Q, q: Q) -> Q:
 
 
 def conj_mul(p: Q, q: Q) -> Q:
-    """`p* q` without forming `p*`."""
-    pw, px, py, pz = p
-    return mul((pw, -px, -py, -pz), q)
+    """`p* q`."""
+    return mul(conj(p), q)
 
 
 def scale(v: V, s: Array) -> V:
@@ -72,17 +83,22 @@ def scale(v: V, s: Array) -> V:
 def exp_pure(v: V) -> Q:
     """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`."""
     x, y, z = v
-    sinc, cos = _sinc_cos(x * x + y * y + z * z)
+    sinc, cos = _sinc_cos(dot(v, v))
     return cos, x * sinc, y * sinc, z * sinc
 
 
 def log_unit(q: Q) -> V:
     """Vector part of `log(q / |q|)`; `pi` along `x` on the negative real axis."""
     w, x, y, z = q
-    m2 = x * x + y * y + z * z
+    m2 = dot(q[1:], q[1:])
     neg_real = (m2 == 0) & (w < 0)
     coef = jnp.where(neg_real, 0.0, _atan_ratio(m2, w))
     return jnp.where(neg_real, math.pi, x * coef), y * coef, z * coef
+
+
+def advance(p: Array, step: Array, u: Array) -> Q:
+    """`p exp(u step)` for a `(..., 4)` quaternion and a `(..., 3)` step (half-angle units)."""
+    return mul(split(p), exp_pure(scale(split3(step), u)))
 
 
 def geodesic(a: Q, b: Q, u: Array) -> Q:

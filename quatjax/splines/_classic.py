@@ -51,8 +51,7 @@ class PiecewiseSlerp(AbstractCurve):
     steps: Float[Array, "n-1 3"]  # log(q_i* q_i+1), half-angle units
 
     def _segment(self, i, u):
-        step = _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i]), u))
-        return _soa.join(_soa.mul(_soa.split(self.keys[i]), step))
+        return _soa.join(_soa.advance(self.keys[i], self.steps[i], u))
 
 
 def piecewise_slerp(times: ArrayLike, keys: ArrayLike) -> PiecewiseSlerp:
@@ -78,10 +77,8 @@ class Squad(AbstractCurve):
     inner_steps: Float[Array, "n-1 3"]
 
     def _segment(self, i, u):
-        outer = _soa.exp_pure(_soa.scale(_soa.split3(self.outer_steps[i]), u))
-        inner = _soa.exp_pure(_soa.scale(_soa.split3(self.inner_steps[i]), u))
-        outer = _soa.mul(_soa.split(self.keys[i]), outer)
-        inner = _soa.mul(_soa.split(self.outgoing[i]), inner)
+        outer = _soa.advance(self.keys[i], self.outer_steps[i], u)
+        inner = _soa.advance(self.outgoing[i], self.inner_steps[i], u)
         return _soa.join(_soa.geodesic(outer, inner, 2.0 * u * (1.0 - u)))
 
 
@@ -128,10 +125,7 @@ class CatmullRom(AbstractCurve):
 
     def _segment(self, i, u):
         points = (self.keys[i], self.control[i, 0], self.control[i, 1])
-        level = [
-            _soa.mul(_soa.split(p), _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i, k]), u)))
-            for k, p in enumerate(points)
-        ]
+        level = [_soa.advance(p, self.steps[i, k], u) for k, p in enumerate(points)]
         while len(level) > 1:
             level = [_soa.geodesic(a, b, u) for a, b in zip(level[:-1], level[1:], strict=True)]
         return _soa.join(level[0])
