@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -80,11 +81,33 @@ def scale(v: V, s: Array) -> V:
     return v[0] * s, v[1] * s, v[2] * s
 
 
+@jax.custom_jvp
+def materialize(x: Array) -> Array:
+    """`x`, unchanged, but computed once: XLA's CPU fusion keeps a division's result
+    in memory rather than recomputing it inside each consumer.
+
+    `exp_pure`'s cosine feeds all four components of the product that follows,
+    and XLA recomputed it in each (21 cosines for the 6 exponentials of a
+    Catmull-Rom sample, counted in the optimised HLO). Dividing by `1 + 0 x`
+    (exactly 1 for finite `x`; XLA does not fold `0 x`) leaves 6: 10^5 samples of
+    a 100-key curve, float64, 2-core CPU: Catmull-Rom 25 -> 19.5 ms, squad
+    13 -> 11 ms, B-spline 16 -> 13 ms. `jax.lax.optimization_barrier`, a
+    two-element reduction and a one-trip `while_loop` left the count at 21;
+    anchoring the level outputs as well measured no further gain.
+    """
+    return x / (1.0 + 0.0 * x)
+
+
+@materialize.defjvp
+def _materialize_jvp(primals, tangents):
+    return materialize(primals[0]), tangents[0]
+
+
 def exp_pure(v: V) -> Q:
     """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`."""
     x, y, z = v
     sinc, cos = _sinc_cos(dot(v, v))
-    return cos, x * sinc, y * sinc, z * sinc
+    return materialize(cos), x * sinc, y * sinc, z * sinc
 
 
 def log_unit(q: Q) -> V:

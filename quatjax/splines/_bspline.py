@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -50,19 +49,17 @@ class BSpline(AbstractCurve):
 
     def _segment(self, i, u):
         c = self.basis[i]  # (..., 3, 4)
-        # The three factors go through a `fori_loop`, which materialises the running
-        # product between them. Unrolled, XLA's CPU fusion duplicates each level's
-        # four components into the four consumers of the next (the work grows about
-        # 4x per factor: 4, 6 and 28 ms for one, two and three factors, 10^5
-        # samples); the loop measured 8.5 ms against 31 ms unrolled.
-
-        def factor(k, q):
-            ck = jnp.take(c, k, axis=-2)
+        q = _soa.split(self.padded[i])
+        for k in range(3):
+            ck = c[..., k, :]
             bc = ((ck[..., 3] * u + ck[..., 2]) * u + ck[..., 1]) * u + ck[..., 0]
-            step = _soa.split3(self.steps[i + k])
-            return _soa.mul(q, _soa.exp_pure(_soa.scale(step, bc)))
-
-        return _soa.join(jax.lax.fori_loop(0, 3, factor, _soa.split(self.padded[i])))
+            q = _soa.mul(q, _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i + k]), bc)))
+            # Keep the running product in memory: fused, XLA duplicates each factor's
+            # four components into the four consumers of the next (4, 6 and 28 ms for
+            # one, two and three factors before `exp_pure` kept its cosine; a
+            # `fori_loop` over the factors measured 10.7 ms, this 9.8 ms; 10^5 samples).
+            q = tuple(map(_soa.materialize, q))
+        return _soa.join(q)
 
 
 # Power-basis coefficients of the cubic through the values at u = 0, 1/3, 2/3, 1:
