@@ -57,9 +57,10 @@ from .._algebra import _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
+from .._rotations import rotate
 from ._banded import BlockTridiagonal, BlockTridiagonalNormal, block_thomas
 from ._classic import _key_tangents, _rel_log
-from ._curve import AbstractCurve, check_times_keys, gauss_legendre, unflip
+from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
 from ._so3 import body_rates, right_jacobian_solve
 
 N_BUBBLES = 2
@@ -314,6 +315,43 @@ class MinimalAcceleration(AbstractCurve):
         r, _, _ = _poly(self.coefficients[i], u)
         return _mul(self.keys[i], _exp_rv(r))
 
+    def _body_rates(self, t: Array) -> tuple[Array, Array, Array]:
+        """`q`, body `omega` and `omega'` at `t` in closed form (`_so3.body_rates`).
+
+        `q = q_i Exp(r(u))` has the body rates of `Exp(r)`: `omega = J_r(r) r'`.
+        Outside the time range the curve holds its end orientation: zero rates.
+        """
+        i, u = self._locate(t)
+        h = (self.times[i + 1] - self.times[i])[..., None]
+        r, dr, ddr = _poly(self.coefficients[i], u)
+        omega, alpha = body_rates(r, dr / h, ddr / (h * h))
+        inside = ((t >= self.times[0]) & (t <= self.times[-1]))[..., None]
+        zero = jnp.zeros_like(omega)
+        q = _mul(self.keys[i], _exp_rv(r))
+        return q, jnp.where(inside, omega, zero), jnp.where(inside, alpha, zero)
+
+    # Closed forms rather than the base class's `jax.jvp` through `q(t)` (equal to
+    # rounding): one evaluation instead of a second-order jvp, and the
+    # Euler-Lagrange residual needs two nested jvps instead of four. Compiled: on
+    # 2001 samples of 8 keys, eager 2.1 s (velocity) and 1.7 s (energy), compiled
+    # 0.7 s each, in a fresh process. (For the closed-form curves compiling their
+    # second-order jvp is the slower choice: Catmull-Rom's energy 18 s against 0.4 s.)
+    @eqx.filter_jit
+    def angular_velocity(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
+        _check_frame(frame)
+        q, omega, _ = self._body_rates(jnp.asarray(t, self.times.dtype))
+        return rotate(q, omega) if frame == "world" else omega
+
+    @eqx.filter_jit
+    def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
+        # world: d/dt (R omega_b) = R (omega_b x omega_b + omega_b') = R omega_b'
+        _check_frame(frame)
+        q, _, alpha = self._body_rates(jnp.asarray(t, self.times.dtype))
+        return rotate(q, alpha) if frame == "world" else alpha
+
+    # Compiled: its four-level derivative tower dispatched op by op took 5.9 s on
+    # 501 samples of 8 keys (eager, 2-core CPU), compiled 2.6 s and then ~1 ms.
+    @eqx.filter_jit
     def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
         """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
 
@@ -325,29 +363,25 @@ class MinimalAcceleration(AbstractCurve):
         t = jnp.asarray(t, self.times.dtype)
         ones = jnp.ones_like(t)
 
-        def w(s):
-            return self.angular_velocity(s, frame="body")
-
         def dw(s):
-            return jax.jvp(w, (s,), (ones,))[1]
+            return self._body_rates(s)[2]
 
         def ddw(s):
             return jax.jvp(dw, (s,), (ones,))[1]
 
-        omega = w(t)
+        omega = self._body_rates(t)[1]
         d2, d3 = jax.jvp(ddw, (t,), (ones,))
         return d3 + jnp.cross(omega, d2)
 
 
-def _end_velocity(v, name: str, q: Array, dtype) -> Array | None:
+def _end_velocity(v, name: str, dtype) -> Array:
+    """A world-frame end velocity `(3,)` checked for shape; zeros for a free end."""
     if v is None:
-        return None
+        return jnp.zeros((3,), dtype)
     v = as_float(v, name).astype(dtype)
     if v.shape != (3,):
         raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}.")
-    v = eqx.error_if(v, ~jnp.all(jnp.isfinite(v)), f"`{name}` must be finite.")
-    # world -> body frame at that key: omega_body = R^T omega_world
-    return to_matrix(q).T @ v
+    return v
 
 
 def default_solver(dtype) -> optx.LevenbergMarquardt:
@@ -404,29 +438,42 @@ def fit_minimal_acceleration(
 
     **Returns:** a `MinimalAcceleration` curve.
     """
+    # Everything after the trace-time checks runs as one compiled program, cached by
+    # shapes, dtypes and options (natural and clamped ends share it: the end
+    # conditions are data). Called eagerly, the fit compiled inside optimistix and
+    # dispatched the rest op by op: a first call on 8 keys took 10.5 s, now 6.5 s,
+    # and a clamped call after a natural one 0.97 s, now a cache hit.
+    times, keys = as_float(times, "times"), as_float(keys, "keys")
+    dtype = keys.dtype  # the curve's dtype (`check_times_keys` casts times to it)
+    clamp = (start_velocity is not None, end_velocity is not None)
+    v0 = _end_velocity(start_velocity, "start_velocity", dtype)
+    v1 = _end_velocity(end_velocity, "end_velocity", dtype)
+    n = keys.shape[0] if keys.ndim == 2 else 0
+    mask = np.zeros((max(n, 2), BLOCK), bool)
+    mask[-1, 6:] = True  # the last key has no segment after it: no bubbles
+    # natural end: alpha = 0 is pinned; clamped end: omega is
+    for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
+        mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
+    return _fit(times, keys, jnp.asarray(mask), v0, v1, solver, max_steps, throw)
+
+
+@eqx.filter_jit
+def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
     times, keys = check_times_keys(times, keys)
     keys = eqx.error_if(keys, ~jnp.all(jnp.isfinite(keys)), "`keys` must be finite (no NaN).")
     keys = eqx.error_if(keys, jnp.any(_norm2(keys) == 0), "`keys` must be non-zero quaternions.")
     keys = unflip(keys)
     dtype = keys.dtype
     n = keys.shape[0]
-    v0 = _end_velocity(start_velocity, "start_velocity", keys[0], dtype)
-    v1 = _end_velocity(end_velocity, "end_velocity", keys[-1], dtype)
-
-    mask = np.zeros((n, BLOCK), bool)
-    mask[-1, 6:] = True  # the last key has no segment after it: no bubbles
+    v0 = eqx.error_if(v0, ~jnp.all(jnp.isfinite(v0)), "`start_velocity` must be finite.")
+    v1 = eqx.error_if(v1, ~jnp.all(jnp.isfinite(v1)), "`end_velocity` must be finite.")
+    # world -> body frame at the end keys: omega_body = R^T omega_world; used only
+    # where `mask` pins omega (a clamped end).
     fixed = jnp.zeros((n, BLOCK), dtype)
-    if v0 is None:
-        mask[0, 3:6] = True  # natural: alpha = 0
-    else:
-        mask[0, 0:3] = True
-        fixed = fixed.at[0, 0:3].set(v0)
-    if v1 is None:
-        mask[-1, 3:6] = True
-    else:
-        mask[-1, 0:3] = True
-        fixed = fixed.at[-1, 0:3].set(v1)
-    problem = _Problem(times, keys, jnp.asarray(mask), fixed)
+    fixed = fixed.at[0, 0:3].set(to_matrix(keys[0]).T @ v0)
+    fixed = fixed.at[-1, 0:3].set(to_matrix(keys[-1]).T @ v1)
+    fixed = jnp.where(mask, fixed, 0.0)
+    problem = _Problem(times, keys, mask, fixed)
 
     # Warm start: Catmull-Rom tangents (C1) and zero accelerations and bubbles.
     y0 = jnp.zeros((n, BLOCK), dtype)
