@@ -159,3 +159,27 @@ def test_ten_thousand_keys():
     for f in (c.angular_velocity, c.angular_acceleration):
         jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
         assert jump < 1e-6 * amax
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("scale", [1e-3, 0.5, 2.5])
+def test_segment_jacobian_by_chain_rule_equals_forward_mode(dtype, scale):
+    # The solver's per-segment Jacobian is assembled by hand (`_segment_jacobian`);
+    # it must equal plain forward mode through the residuals, small and large
+    # rotations (near the series / closed-form switch of the SO(3) coefficients).
+    import jax
+
+    from quatjax.splines import _minimal as m
+
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(20, m._Z_SIZE)) * scale
+    z[:, -1] = rng.uniform(0.2, 3.0, 20)
+    delta = z[:, m._Z_DELTA]
+    norm = np.linalg.norm(delta, axis=-1, keepdims=True)
+    z[:, m._Z_DELTA] = np.where(norm > 3.0, delta / norm * 3.0, delta)  # |delta| < pi
+    z = jnp.asarray(z, dtype)
+    expected = jax.vmap(jax.jacfwd(m._one_segment))(z)
+    got = m._segment_jacobian(z)
+    assert got.shape == expected.shape == (20, 3 * m.QUAD_ORDER, m._Z_SIZE)
+    tol = 1e-12 if dtype == jnp.float64 else 2e-5
+    np.testing.assert_allclose(got, expected, atol=tol * float(jnp.abs(expected).max()), rtol=0)

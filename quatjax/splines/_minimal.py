@@ -115,6 +115,16 @@ def _exp_rv(r: Array) -> Array:
     return _exp_pure(0.5 * r)
 
 
+def _right_data(delta: Array, w1: Array, a1: Array) -> tuple[Array, Array]:
+    """`dr/dt` and `d2r/dt2` at a segment's right end from its key's `omega`, `alpha`.
+
+    `omega = J_r(r) r'` and `alpha = J_r(r) r'' + (dJ_r[r'] r')`, inverted exactly.
+    """
+    rdot1 = right_jacobian_solve(delta, w1)
+    _, curv = body_rates(delta, rdot1, jnp.zeros_like(delta))
+    return rdot1, right_jacobian_solve(delta, a1 - curv)
+
+
 def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> Array:
     """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment.
 
@@ -122,10 +132,7 @@ def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> 
     `left[6:]`); `right`: the first 6 unknowns (`omega`, `alpha`) at its last key.
     """
     w0, a0, bubbles = left[..., 0:3], left[..., 3:6], left[..., 6:]
-    w1, a1 = right[..., 0:3], right[..., 3:6]
-    rdot1 = right_jacobian_solve(delta, w1)  # dr/dt at the right end
-    _, curv = body_rates(delta, rdot1, jnp.zeros_like(delta))
-    rddot1 = right_jacobian_solve(delta, a1 - curv)
+    rdot1, rddot1 = _right_data(delta, right[..., 0:3], right[..., 3:6])
     hh = h[..., None]
     data = [
         jnp.zeros_like(delta),
@@ -164,12 +171,108 @@ def _one_segment(z: Array) -> Array:
     return (jnp.sqrt(h * weights)[:, None] * alpha).reshape(-1)
 
 
+# The segment basis and its first two u-derivatives at the residual's nodes,
+# `(3, QUAD_ORDER, 6 + N_BUBBLES)`, for the Jacobian's chain rule.
+def _basis_at_nodes() -> np.ndarray:
+    u = 0.5 * (np.polynomial.legendre.leggauss(QUAD_ORDER)[0] + 1.0)
+    k = np.arange(DEGREE + 1)
+    powers = [
+        u[:, None] ** k,
+        k * u[:, None] ** np.maximum(k - 1, 0),
+        k * (k - 1) * u[:, None] ** np.maximum(k - 2, 0),
+    ]
+    return np.stack(powers) @ _HERMITE
+
+
+_BASIS_AT_NODES = _basis_at_nodes()
+
+
+def _node_alpha(y: Array) -> Array:
+    """Body angular acceleration from `y = (r, r', r'')` `(..., 9)` (time derivatives)."""
+    return body_rates(y[..., 0:3], y[..., 3:6], y[..., 6:9])[1]
+
+
+def _segment_jacobian(z: Array) -> Array:
+    """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule: `(n-1, 36, 22)`.
+
+    The residuals depend on `z` through the 8 Hermite data of the segment
+    (`_segment_coefficients`), linear in the left key's unknowns and the bubbles,
+    and through `h`. So the nonlinear part is differentiated per node in the
+    9 inputs `(r, r', r'')` of `body_rates` (forward mode, 9 tangents) and per
+    segment in the 9 inputs `(delta, omega_1, alpha_1)` of the right-end data;
+    the rest is the basis at the nodes (constants) and small products. Forward
+    mode over all 22 inputs at every node cost 66 ms for 999 segments, this 24 ms
+    (float64, 2-core CPU; equal to 1e-13).
+    """
+    _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+    phi = jnp.asarray(_BASIS_AT_NODES, z.dtype)  # (order d, node g, basis m)
+    h = z[:, -1]
+    hh = h[:, None]
+    w0, a0, b0, b1 = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12]
+    w1, a1, delta = z[:, 12:15], z[:, 15:18], z[:, _Z_DELTA]
+    rdot1, rddot1 = _right_data(delta, w1, a1)
+
+    def right(x):  # (delta, w1, a1) -> (rdot1, rddot1), for its Jacobian (6, 9)
+        return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
+
+    dright = jax.vmap(jax.jacfwd(right))(jnp.concatenate([delta, w1, a1], axis=-1))
+    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
+    # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
+    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    y = jnp.einsum("dgm,sml->sgdl", phi, jnp.stack(data, axis=1)) * scale[:, None, :, None]
+    ys = y.reshape(*y.shape[:2], 9)
+    alpha = _node_alpha(ys)  # (S, g, 3)
+    tangents = jnp.eye(9, dtype=z.dtype)
+
+    def node_jvp(t):
+        return jax.jvp(_node_alpha, (ys,), (jnp.broadcast_to(t, ys.shape),))[1]
+
+    jac_y = jax.vmap(node_jvp, out_axes=-1)(tangents).reshape(*alpha.shape, 3, 3)  # (S,g,k,d,l)
+    # d alpha / d data_m (3 x 3 per node and basis function m)
+    g = jnp.einsum("sgkdl,dgm,sd->msgkl", jac_y, phi, scale)
+    h4 = h[:, None, None, None]
+
+    def mat(a, b):  # (S, g, 3, 3) @ (S, 3, q)
+        return jnp.einsum("sgkl,slq->sgkq", a, b)
+
+    def vec(a, b):  # (S, g, 3, 3) @ (S, 3)
+        return jnp.einsum("sgkl,sl->sgk", a, b)
+
+    dr1 = dright[:, 0:3]  # d rdot1 / d (delta, w1, a1); it does not depend on a1
+    dr2 = dright[:, 3:6]
+    d_delta = g[3] + h4 * mat(g[4], dr1[..., 0:3]) + h4 * h4 * mat(g[5], dr2[..., 0:3])
+    d_w1 = h4 * mat(g[4], dr1[..., 3:6]) + h4 * h4 * mat(g[5], dr2[..., 3:6])
+    d_a1 = h4 * h4 * mat(g[5], dr2[..., 6:9])
+    # h: through the data (h w0, h^2 a0, h rdot1, h^2 rddot1) and the 1/h, 1/h^2 of
+    # the time derivatives at fixed data
+    at_fixed_data = (
+        -(
+            jnp.einsum("sgkl,sgl->sgk", jac_y[..., 1, :], y[:, :, 1])
+            + 2.0 * jnp.einsum("sgkl,sgl->sgk", jac_y[..., 2, :], y[:, :, 2])
+        )
+        / hh[..., None]
+    )
+    d_h = (
+        vec(g[1], w0)
+        + vec(g[2], 2.0 * hh * a0)
+        + vec(g[4], rdot1)
+        + vec(g[5], 2.0 * hh * rddot1)
+        + at_fixed_data
+    )
+    blocks = [h4 * g[1], h4 * h4 * g[2], g[6], g[7], d_w1, d_a1, d_delta, d_h[..., None]]
+    dalpha = jnp.concatenate(blocks, axis=-1)  # (S, g, 3, 22), in the order of z
+    sw = jnp.sqrt(hh * weights[None, :])[..., None]  # residual = sqrt(h w_g) alpha
+    jac = sw[..., None] * dalpha
+    jac = jac.at[..., -1].add(0.5 / hh[..., None] * sw * alpha)
+    return jac.reshape(z.shape[0], -1, z.shape[-1])
+
+
 @jax.custom_jvp
 def _segments(z: Array) -> Array:
     """`_one_segment` over `(n-1, _Z_SIZE)` inputs, with a block-sparse derivative.
 
-    The custom JVP computes each segment's small `(36, 22)` Jacobian once (forward
-    mode, vmapped) and applies it to the tangents. Under `jax.linearize`, as
+    The custom JVP computes each segment's small `(36, 22)` Jacobian once
+    (`_segment_jacobian`) and applies it to the tangents. Under `jax.linearize`, as
     optimistix's least-squares solvers use it, the Jacobians are computed once per
     step and every Jacobian-vector product (the banded solver probes 36 of them,
     plus their transposes) is a small batched matmul. Differentiating the
@@ -183,7 +286,7 @@ def _segments(z: Array) -> Array:
 def _segments_jvp(primals, tangents):
     (z,), (dz,) = primals, tangents
     out = jax.vmap(_one_segment)(z)
-    jac = jax.vmap(jax.jacfwd(_one_segment))(z)
+    jac = _segment_jacobian(z)
     return out, jnp.einsum("nrk,nk->nr", jac, dz)
 
 
