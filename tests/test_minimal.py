@@ -183,3 +183,39 @@ def test_segment_jacobian_by_chain_rule_equals_forward_mode(dtype, scale):
     assert got.shape == expected.shape == (20, 3 * m.QUAD_ORDER, m._Z_SIZE)
     tol = 1e-12 if dtype == jnp.float64 else 2e-5
     np.testing.assert_allclose(got, expected, atol=tol * float(jnp.abs(expected).max()), rtol=0)
+
+
+@pytest.mark.parametrize("frame", ["world", "body"])
+def test_closed_form_rates_equal_the_jvp_of_the_curve(frame):
+    # MinimalAcceleration overrides the base class's jvp-through-q(t) rates with
+    # closed forms; both must agree inside, at the ends and (zero) outside the range.
+    import jax
+
+    from quatjax.splines._curve import AbstractCurve
+
+    times, keys = walk(6, 120)
+    c = qs.fit_minimal_acceleration(times, keys)
+    t = np.concatenate([np.linspace(times[0] - 0.5, times[-1] + 0.5, 101), times])
+    w = np.asarray(c.angular_velocity(t, frame))
+    a = np.asarray(c.angular_acceleration(t, frame))
+    np.testing.assert_allclose(w, AbstractCurve.angular_velocity(c, t, frame), atol=1e-12)
+    np.testing.assert_allclose(a, AbstractCurve.angular_acceleration(c, t, frame), atol=1e-10)
+    outside = (t < times[0]) | (t > times[-1])
+    assert np.all(w[outside] == 0) and np.all(a[outside] == 0)
+    assert np.max(np.abs(a)) > 1.0  # a curved fit, so the comparison can fail
+    # a Python float is an array argument, not a static one (no recompilation)
+    np.testing.assert_allclose(c.angular_velocity(float(times[2]), frame), w[101 + 2], atol=0)
+
+    # the Euler-Lagrange residual against the four-level jvp tower of q(t)
+    s = jnp.asarray(np.linspace(times[0] + 0.01, times[-1] - 0.01, 37))
+    ones = jnp.ones_like(s)
+
+    def body_w(u):
+        return AbstractCurve.angular_velocity(c, u, "body")
+
+    def d(f):
+        return lambda u: jax.jvp(f, (u,), (ones,))[1]
+
+    expected = d(d(d(body_w)))(s) + jnp.cross(body_w(s), d(d(body_w))(s))
+    got = c.euler_lagrange_residual(s)
+    np.testing.assert_allclose(got, expected, atol=1e-8 * float(jnp.abs(expected).max()))

@@ -435,26 +435,20 @@ class MinimalAcceleration(AbstractCurve):
 
     # Closed forms rather than the base class's `jax.jvp` through `q(t)` (equal to
     # rounding): one evaluation instead of a second-order jvp, and the
-    # Euler-Lagrange residual needs two nested jvps instead of four. Compiled: on
-    # 2001 samples of 8 keys, eager 2.1 s (velocity) and 1.7 s (energy), compiled
-    # 0.7 s each, in a fresh process. (For the closed-form curves compiling their
-    # second-order jvp is the slower choice: Catmull-Rom's energy 18 s against 0.4 s.)
-    @eqx.filter_jit
+    # Euler-Lagrange residual needs two nested jvps instead of four. Compiled (the
+    # module-level functions below; `t` is made an array first, so that Python
+    # floats do not become static arguments): on 2001 samples of 8 keys, eager
+    # 2.1 s (velocity) and 1.7 s (energy), compiled 0.7 s each, in a fresh process.
+    # (For the closed-form curves compiling their second-order jvp is the slower
+    # choice: Catmull-Rom's energy 18 s against 0.4 s eager.)
     def angular_velocity(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         _check_frame(frame)
-        q, omega, _ = self._body_rates(jnp.asarray(t, self.times.dtype))
-        return rotate(q, omega) if frame == "world" else omega
+        return _rate(self, jnp.asarray(t, self.times.dtype), frame, 1)
 
-    @eqx.filter_jit
     def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
-        # world: d/dt (R omega_b) = R (omega_b x omega_b + omega_b') = R omega_b'
         _check_frame(frame)
-        q, _, alpha = self._body_rates(jnp.asarray(t, self.times.dtype))
-        return rotate(q, alpha) if frame == "world" else alpha
+        return _rate(self, jnp.asarray(t, self.times.dtype), frame, 2)
 
-    # Compiled: its four-level derivative tower dispatched op by op took 5.9 s on
-    # 501 samples of 8 keys (eager, 2-core CPU), compiled 2.6 s and then ~1 ms.
-    @eqx.filter_jit
     def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
         """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
 
@@ -463,18 +457,32 @@ class MinimalAcceleration(AbstractCurve):
         `max |omega'| / h^2`, measures how far the polynomial representation is
         from the true Riemannian cubic.
         """
-        t = jnp.asarray(t, self.times.dtype)
-        ones = jnp.ones_like(t)
+        return _euler_lagrange(self, jnp.asarray(t, self.times.dtype))
 
-        def dw(s):
-            return self._body_rates(s)[2]
 
-        def ddw(s):
-            return jax.jvp(dw, (s,), (ones,))[1]
+@eqx.filter_jit
+def _rate(curve: MinimalAcceleration, t: Array, frame: str, order: int) -> Array:
+    # world: d/dt (R omega_b) = R (omega_b x omega_b + omega_b') = R omega_b'
+    q, omega, alpha = curve._body_rates(t)
+    w = omega if order == 1 else alpha
+    return rotate(q, w) if frame == "world" else w
 
-        omega = self._body_rates(t)[1]
-        d2, d3 = jax.jvp(ddw, (t,), (ones,))
-        return d3 + jnp.cross(omega, d2)
+
+# Compiled: its derivative tower dispatched op by op took 5.9 s on 501 samples of
+# 8 keys (eager, 2-core CPU), compiled 2.6 s and then ~1 ms.
+@eqx.filter_jit
+def _euler_lagrange(curve: MinimalAcceleration, t: Array) -> Array:
+    ones = jnp.ones_like(t)
+
+    def dw(s):
+        return curve._body_rates(s)[2]
+
+    def ddw(s):
+        return jax.jvp(dw, (s,), (ones,))[1]
+
+    omega = curve._body_rates(t)[1]
+    d2, d3 = jax.jvp(ddw, (t,), (ones,))
+    return d3 + jnp.cross(omega, d2)
 
 
 def _end_velocity(v, name: str, dtype) -> Array:
