@@ -81,12 +81,16 @@ def test_gradients_by_implicit_differentiation_match_differences():
     grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
     rng = np.random.default_rng(0)
     # The solve ends within ~1e-11 of the optimum, differently for each perturbed
-    # input, so differences at h = 1e-5 carry ~2e-6 of noise (measured) while the
-    # truncation error at h = 1e-4 is ~1e-8 relative: agreement 1e-7 to 1e-9.
-    h = 1e-4
+    # input (and differently after any change in rounding), so central differences
+    # at h = 1e-4 carried 2e-6 to 1.3e-5 relative noise (measured). The five-point
+    # stencil at h = 1e-3 has truncation ~h^4 and a tenth of that noise: agreement
+    # 6e-10 to 1.1e-8 relative (measured for all three argument groups).
+    h = 1e-3
     for i in range(3):
         d = rng.normal(size=args[i].shape)
-        plus = [a + h * d if j == i else a for j, a in enumerate(args)]
-        minus = [a - h * d if j == i else a for j, a in enumerate(args)]
-        fd = (sample(*plus) - sample(*minus)) / (2 * h)
-        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-6, atol=1e-9)
+
+        def at(s, i=i, d=d):
+            return sample(*[a + s * d if j == i else a for j, a in enumerate(args)])
+
+        fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
+        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-7, atol=1e-10)

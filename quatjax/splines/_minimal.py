@@ -61,7 +61,7 @@ from .._rotations import rotate
 from ._banded import BlockTridiagonal, BlockTridiagonalNormal, block_thomas
 from ._classic import _key_tangents, _rel_log
 from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
-from ._so3 import body_rates, right_jacobian_solve
+from ._so3 import body_rates, coefficients, right_jacobian_solve
 
 N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
@@ -192,6 +192,44 @@ def _node_alpha(y: Array) -> Array:
     return body_rates(y[..., 0:3], y[..., 3:6], y[..., 6:9])[1]
 
 
+def _skew(w: Array) -> Array:
+    """`[w]x` `(..., 3, 3)`: `[w]x v = w x v`."""
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    zero = jnp.zeros_like(x)
+    rows = [[zero, -z, y], [z, zero, -x], [-y, x, zero]]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def _node_alpha_jacobian(y: Array) -> Array:
+    """`d alpha / d (r, r', r'')` `(..., 3, 3, 3)` of `_node_alpha` at `y` `(..., 9)`.
+
+    With `K = [r]x`, `x = r x r'`, `p = r . r'`, `q = -a'(s) x + b'(s) r x x`, the
+    acceleration `alpha = J_r(r) r'' + 2 p q + b(s) r' x x` (`_so3.body_rates`) is
+    linear in `r''`, `d alpha / d r'' = J_r(r) = I - a K + b K^2`, and
+    `d alpha / d r' = 2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`;
+    `d alpha / d r` (where `a, b, a', b'` vary) by forward mode, 3 tangents.
+    Forward mode over all 9 inputs measured 12.5 ms at 999 segments x 12 nodes.
+    """
+    r, v = y[..., 0:3], y[..., 3:6]
+    a, b, da, db = (c[..., None, None] for c in coefficients(jnp.sum(r * r, axis=-1)))
+    k = _skew(r)
+    kk = k @ k
+    x = jnp.cross(r, v)
+    q = -da[..., 0] * x + db[..., 0] * jnp.cross(r, x)
+    p = jnp.sum(r * v, axis=-1)[..., None, None]
+    eye = jnp.eye(3, dtype=y.dtype)
+    d_a = eye - a * k + b * kk
+    d_v = 2.0 * q[..., :, None] * r[..., None, :] + 2.0 * p * (-da * k + db * kk)
+    d_v = d_v + b * (_skew(v) @ k - _skew(x))
+
+    def along_r(t):
+        tangent = jnp.concatenate([jnp.broadcast_to(t, r.shape), jnp.zeros_like(y[..., 3:])], -1)
+        return jax.jvp(_node_alpha, (y,), (tangent,))[1]
+
+    d_r = jax.vmap(along_r, out_axes=-1)(eye)  # (..., 3, 3)
+    return jnp.stack([d_r, d_v, d_a], axis=-2)
+
+
 def _segment_jacobian(z: Array) -> Array:
     """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule: `(n-1, 36, 22)`.
 
@@ -222,12 +260,7 @@ def _segment_jacobian(z: Array) -> Array:
     y = jnp.einsum("dgm,sml->sgdl", phi, jnp.stack(data, axis=1)) * scale[:, None, :, None]
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
-    tangents = jnp.eye(9, dtype=z.dtype)
-
-    def node_jvp(t):
-        return jax.jvp(_node_alpha, (ys,), (jnp.broadcast_to(t, ys.shape),))[1]
-
-    jac_y = jax.vmap(node_jvp, out_axes=-1)(tangents).reshape(*alpha.shape, 3, 3)  # (S,g,k,d,l)
+    jac_y = _node_alpha_jacobian(ys)  # (S, g, k, d, l): d alpha_k / d (r, r', r'')_d,l
     # d alpha / d data_m (3 x 3 per node and basis function m)
     g = jnp.einsum("sgkdl,dgm,sd->msgkl", jac_y, phi, scale)
     h4 = h[:, None, None, None]
