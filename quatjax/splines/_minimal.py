@@ -208,7 +208,7 @@ def _node_alpha_jacobian(y: Array) -> Array:
     linear in `r''`, `d alpha / d r'' = J_r(r) = I - a K + b K^2`, and
     `d alpha / d r' = 2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`;
     `d alpha / d r` (where `a, b, a', b'` vary) by forward mode, 3 tangents.
-    Forward mode over all 9 inputs measured 12.5 ms at 999 segments x 12 nodes.
+    Forward mode over all 9 inputs: 16.8 ms at 999 segments x 12 nodes, this 7.6 ms.
     """
     r, v = y[..., 0:3], y[..., 3:6]
     a, b, da, db = (c[..., None, None] for c in coefficients(jnp.sum(r * r, axis=-1)))
@@ -240,6 +240,7 @@ def _segment_jacobian(z: Array) -> Array:
     segment in the 9 inputs `(delta, omega_1, alpha_1)` of the right-end data;
     the rest is the basis at the nodes (constants) and small products. Forward
     mode over all 22 inputs at every node cost 66 ms for 999 segments, this 24 ms
+    with a forward-mode node Jacobian and ~19 ms with `_node_alpha_jacobian`
     (float64, 2-core CPU; equal to 1e-13).
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
