@@ -236,7 +236,7 @@ def _segment_jacobian(z: Array) -> Array:
     The residuals depend on `z` through the 8 Hermite data of the segment
     (`_segment_coefficients`), linear in the left key's unknowns and the bubbles,
     and through `h`. So the nonlinear part is differentiated per node in the
-    9 inputs `(r, r', r'')` of `body_rates` (forward mode, 9 tangents) and per
+    9 inputs `(r, r', r'')` of `body_rates` (`_node_alpha_jacobian`) and per
     segment in the 9 inputs `(delta, omega_1, alpha_1)` of the right-end data;
     the rest is the basis at the nodes (constants) and small products. Forward
     mode over all 22 inputs at every node cost 66 ms for 999 segments, this 24 ms
