@@ -121,6 +121,24 @@ def test_two_keys():
     np.testing.assert_allclose(c(1.0), qj.slerp(keys[0], keys[1], 0.5), atol=1e-12)
 
 
+def test_the_unit_of_time_does_not_matter():
+    """Times in s/30 or in 30 s: the same solve (steps) and the same curve, rescaled.
+
+    With optimistix's unscaled damping the step count depended on the unit (on these
+    keys: 13 steps in seconds, 41 in s/30, 21 in 30 s; now 10 in each).
+    """
+    times, keys = walk(20, 60, seed=11)
+    base = qs.fit_minimal_acceleration(times, keys)
+    for s in (1 / 30, 30.0):
+        c = qs.fit_minimal_acceleration(times * s, keys)
+        assert int(c.stats["num_steps"]) == int(base.stats["num_steps"])
+        np.testing.assert_allclose(c.velocities * s, base.velocities, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(c.accelerations * s**2, base.accelerations, rtol=1e-7, atol=1e-9)
+        u = np.linspace(times[0], times[-1], 50)
+        np.testing.assert_allclose(qj.distance(c(u * s), base(u)), 0.0, atol=1e-9)
+        np.testing.assert_allclose(qs.energy(c) * s**3, qs.energy(base), rtol=1e-9)
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="at least 2 keys"):
         qs.fit_minimal_acceleration(np.zeros(1), np.ones((1, 4)))

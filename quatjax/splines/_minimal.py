@@ -334,6 +334,34 @@ class _Problem(eqx.Module):
     def deltas(self) -> Array:
         return 2.0 * _rel_log(self.keys[:-1], self.keys[1:])
 
+    @property
+    def scale(self) -> Array:
+        """`(n, BLOCK)` units of the unknowns: the solver works on `x / scale`.
+
+        `omega` in units of `1 / hbar`, `alpha` of `1 / hbar^2` (hbar: the mean of the
+        intervals beside each key), bubbles (already dimensionless) as they are. With
+        the residuals scaled by `T^1.5` (`T` the mean interval) the solver's problem
+        does not depend on the unit of time: Levenberg-Marquardt's damping `lambda I`
+        is compared with a normal matrix of order one. Measured before this scaling,
+        with the same keys at times in s/120, s/30, s and 30 s: 20-88 steps at
+        10-150 degree steps, the fewest at seconds.
+        """
+        h = jnp.diff(self.times)
+        hbar = 0.5 * (jnp.concatenate([h[:1], h]) + jnp.concatenate([h, h[-1:]]))[:, None]
+        one = jnp.ones((h.shape[0] + 1, BLOCK - 6), h.dtype)
+        return jnp.concatenate(
+            [
+                jnp.broadcast_to(1.0 / hbar, (hbar.shape[0], 3)),
+                jnp.broadcast_to(1.0 / hbar**2, (hbar.shape[0], 3)),
+                one,
+            ],
+            axis=1,
+        )
+
+    @property
+    def residual_scale(self) -> Array:
+        return jnp.mean(jnp.diff(self.times)) ** 1.5
+
     def effective(self, x: Array) -> Array:
         return jnp.where(self.mask, self.fixed, x)
 
@@ -354,17 +382,30 @@ class _Problem(eqx.Module):
         res = self.residuals(x)
         return 0.5 * jnp.sum(res * res)
 
+    def scaled_residuals(self, y: Array) -> Array:
+        """The residuals the solvers see, in the scaled unknowns `y = x / scale`."""
+        scale = self.scale
+        h = jnp.diff(self.times)
+        xe = self.effective(y * scale)
+        z = _segment_inputs(xe, self.deltas, h)
+        pin = jnp.where(self.mask, y - self.fixed / scale, 0.0)
+        return jnp.concatenate([self.residual_scale * _segments(z).reshape(-1), pin.reshape(-1)])
 
-def _objective(x, problem: _Problem):
-    return problem.objective(x)
+    def scaled_objective(self, y: Array) -> Array:
+        res = self.scaled_residuals(y)
+        return 0.5 * jnp.sum(res * res)
 
 
-def _gradient(x, problem: _Problem):
-    return jax.grad(problem.objective)(x)
+def _objective(y, problem: _Problem):
+    return problem.scaled_objective(y)
 
 
-def _residuals(x, problem: _Problem):
-    return problem.residuals(x)
+def _gradient(y, problem: _Problem):
+    return jax.grad(problem.scaled_objective)(y)
+
+
+def _residuals(y, problem: _Problem):
+    return problem.scaled_residuals(y)
 
 
 def _segment_inputs(x: Array, deltas: Array, h: Array) -> Array:
@@ -545,8 +586,16 @@ def default_solver(dtype) -> optx.LevenbergMarquardt:
     # at 1e-8 (16 steps on 100 keys at 60 degrees) J is already at machine
     # precision (measured: equal to the 1e-13 solution to 4e-16 relative from 1e-4
     # on), and the unknowns are within ~1e-8 of the limit.
+    # The search: the first damping 1e-3 (the scaled normal matrix is of order one,
+    # `_Problem.scale`) and rounding-level ties accepted (`_TrustRegion`). Measured on
+    # walks of 10-1000 keys with 10-175 degree steps (12 key sets, 1e-8): 1549 steps
+    # in all with optimistix's search (12-19 at 10-60 degrees, 176-256 at 175), 978
+    # with ties accepted, 912 with the first damping 1e-3 too (7-11 at 10-60 degrees,
+    # 116-175 at 175: there Gauss-Newton converges linearly, at a rate ~0.7).
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=BlockTridiagonalNormal())
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=BlockTridiagonalNormal())
+    search = _TrustRegion(initial_step_size=1e3, rounding=100.0)
+    return eqx.tree_at(lambda s: s.search, solver, search)
 
 
 def fit_minimal_acceleration(
@@ -642,12 +691,16 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     )
 
 
-def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
+def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
+    """Solve from the unknowns `x0`; the solver sees `y = x / problem.scale`."""
+    scale = problem.scale
     if solver is None:
-        solver = default_solver(y0.dtype)
+        solver = default_solver(x0.dtype)
     module = type(solver).__module__ or ""
     if module.startswith("jaxopt"):
-        return _solve_jaxopt(problem, y0, solver, max_steps, throw)
+        y, result, stats = _solve_jaxopt(problem, x0 / scale, solver, max_steps, throw)
+        return y * scale, result, stats
+    y0 = x0 / scale
     solver = _trust_region_in_dtype(solver)
     # `fit_minimal_acceleration` differentiates through `_implicit` and solves on
     # stopped values; this adjoint serves direct callers of `_solve` only. Its Jacobian
@@ -670,21 +723,48 @@ def _solve(problem: _Problem, y0: Array, solver, max_steps: int, throw: bool):
             "`solver` must be an optimistix root finder, minimiser or least-squares solver, "
             f"or a jaxopt solver; got {type(solver).__name__}."
         )
-    return sol.value, sol.result, dict(sol.stats)
+    return sol.value * scale, sol.result, dict(sol.stats)
 
 
 class _TrustRegion(optx.ClassicalTrustRegion):
-    """`optimistix.ClassicalTrustRegion` whose step size has the dtype of `y`.
+    """`optimistix.ClassicalTrustRegion` in the dtype of `y`, optionally noise-aware.
 
     The original starts from `jnp.array(1.0)`, float64 once x64 is enabled, which
     turns the damped operator of a float32 Levenberg-Marquardt solve into float64
     and lineax then rejects the float32 right-hand side.
+
+    - `initial_step_size`: the first step size (for Levenberg-Marquardt, the
+      inverse of the first damping).
+    - `rounding`: a step whose predicted and actual changes of the loss are both
+      within `rounding * eps * loss` is accepted. Near the optimum the actual change
+      is rounding noise, about as often up as down; the classical rule rejects the
+      ups and shrinks the step, so the solve spent its last steps rejecting
+      (measured: 5 of 11 steps at 30-degree steps; at 175 degrees and 1000 keys it
+      never met the tolerance in 256 steps). `0` is the classical rule.
     """
+
+    initial_step_size: float = 1.0
+    rounding: float = 0.0
 
     def init(self, y, f_info_struct):
         state = super().init(y, f_info_struct)
         dtype = jax.tree_util.tree_leaves(y)[0].dtype
-        return eqx.tree_at(lambda s: s.step_size, state, state.step_size.astype(dtype))
+        step_size = jnp.asarray(self.initial_step_size, dtype)
+        return eqx.tree_at(lambda s: s.step_size, state, step_size)
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = super().step(
+            first_step, y, y_eval, f_info, f_eval_info, state
+        )
+        if self.rounding:
+            predicted = self.predict_reduction(y_eval - y, f_info)  # y: one array here
+            f_min = f_info.as_min()
+            noise = self.rounding * jnp.finfo(predicted.dtype).eps * jnp.abs(f_min)
+            tie = (f_eval_info.as_min() - f_min <= noise) & (-predicted <= noise)
+            step_size = jnp.where(tie & ~accept, state.step_size, step_size)
+            new_state = eqx.tree_at(lambda s: s.step_size, new_state, step_size)
+            accept = accept | tie
+        return step_size, accept, result, new_state
 
 
 def _trust_region_in_dtype(solver):
@@ -700,10 +780,10 @@ def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: b
     shape = y0.shape
 
     def residuals(flat, problem):
-        return problem.residuals(flat.reshape(shape))
+        return problem.scaled_residuals(flat.reshape(shape))
 
     def objective(flat, problem):
-        return problem.objective(flat.reshape(shape))
+        return problem.scaled_objective(flat.reshape(shape))
 
     fields = {f.name for f in dataclasses.fields(solver)}
     if "residual_fun" in fields:
@@ -719,7 +799,7 @@ def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: b
     x = x.reshape(shape)
     grad = _gradient(x, problem)
     tol = 1e-6 if y0.dtype == jnp.float64 else 1e-3
-    ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(problem.objective(x)))
+    ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(problem.scaled_objective(x)))
     result = optx.RESULTS.where(
         ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached
     )
