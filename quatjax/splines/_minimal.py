@@ -31,13 +31,18 @@ J = 254.608840 with no bubbles, 254.593314 with one, 254.591794 with two (the
 default) and 254.591762 with three, so two bubbles are about 1.3e-7 (relative)
 above the three-bubble curve (four bubbles made Newton stall at 1e-10).
 
-Solver: Levenberg-Marquardt (`optimistix.LevenbergMarquardt`) on the residuals
-`sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose squares sum to J. Each
-residual touches the unknowns of two neighbouring keys only, so the normal
-matrix is block tridiagonal and every step is an O(n) banded solve
-(`BlockTridiagonalNormal`), started from Catmull-Rom tangents. Gradients with respect to keys,
-times and end velocities come from the implicit function theorem (`_implicit`:
-the Hessian assembled from per-segment Hessians, solved by block Thomas), never by
+Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose
+squares sum to J. Each touches the unknowns of two neighbouring keys only, so the
+Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
+minimiser), damped Newton steps on the exact Hessian (`_segment_newton`: the
+Gauss-Newton part plus the curvature of the acceleration in closed form,
+`_node_alpha_hessian`), each an O(n) block Thomas solve, in a trust region,
+started from Catmull-Rom tangents and working on unknowns scaled to the key
+intervals (`_Problem.scale`). Any optimistix least-squares solver, minimiser or
+root finder (or a jaxopt solver) can be passed instead. Gradients with respect
+to keys, times and end velocities come from the implicit function theorem
+(`_implicit`: the Hessian assembled from per-segment Hessians, solved by block
+Thomas), never by
 unrolling the solver.
 """
 
@@ -58,10 +63,11 @@ from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
 from .._rotations import rotate
-from ._banded import BlockTridiagonal, BlockTridiagonalNormal, block_thomas
+from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _key_tangents, _rel_log
 from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
-from ._so3 import body_rates, coefficients, right_jacobian_solve
+from ._newton import BlockNewton
+from ._so3 import body_rates, coefficient_derivatives, coefficients, right_jacobian_solve
 
 N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
@@ -301,6 +307,172 @@ def _segment_jacobian(z: Array) -> Array:
     return jac.reshape(z.shape[0], -1, z.shape[-1])
 
 
+def _node_alpha_hessian(y: Array, lam: Array) -> Array:
+    """`d2 (lam . alpha) / d (r, r', r'')^2` `(..., 9, 9)` of `_node_alpha` at `y`, closed form.
+
+    With the features `u = (s, L, P, Q, T_A, T_v, lam_A, lam_v, V)`: `s = r.r`,
+    `L = lam.r`, `P = r.r'`, `Q = r.r''`, `T_A = lam.(r x r'')`, `T_v = lam.(r x r')`,
+    `lam_A = lam.r''`, `lam_v = lam.r'`, `V = r'.r'` (each linear or bilinear in
+    `y`), the acceleration of `_so3.body_rates` is
+
+        lam . alpha = (1 - b s) lam_A - a T_A + b L Q - 2 a' P T_v + 2 b' L P^2
+                      - (2 b' s + b) P lam_v + b L V,
+
+    a polynomial in `u` whose coefficients `a, b, a', b'` depend on `s` only; so
+    the Hessian is `G^T (d2F/du2) G + sum_i (dF/du_i) d2u_i` with `G = du/dy` and
+    constant feature Hessians. Equal to `jax.hessian` to 3e-14 (relative); 27 ms
+    for 12k nodes against 58 ms, and no autodiff of the series to compile.
+    """
+    r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
+    s = jnp.sum(r * r, axis=-1)
+    a, b, a1, b1 = coefficients(s)
+    a2, b2, a3, b3 = coefficient_derivatives(s)
+
+    def dot(p, q):
+        return jnp.sum(p * q, axis=-1)
+
+    lxr = jnp.cross(lam, r)
+    ll, pp, qq, vv = dot(lam, r), dot(r, v), dot(r, acc), dot(v, v)
+    ta, tv, la, lv = dot(acc, lxr), dot(v, lxr), dot(lam, acc), dot(lam, v)
+    c1s, c1ss = -(b1 * s + b), -(b2 * s + 2.0 * b1)  # c1 = 1 - b s
+    c3, c3s, c3ss = 2.0 * b1 * s + b, 2.0 * b2 * s + 3.0 * b1, 2.0 * b3 * s + 5.0 * b2
+    f_s = c1s * la - a1 * ta + b1 * ll * qq - 2.0 * a2 * pp * tv + 2.0 * b2 * ll * pp * pp
+    f_s = f_s - c3s * pp * lv + b1 * ll * vv
+    f_p = -2.0 * a1 * tv + 4.0 * b1 * ll * pp - c3 * lv
+    f_ss = c1ss * la - a2 * ta + b2 * ll * qq - 2.0 * a3 * pp * tv + 2.0 * b3 * ll * pp * pp
+    f_ss = f_ss - c3ss * pp * lv + b2 * ll * vv
+    f_sl = b1 * qq + 2.0 * b2 * pp * pp + b1 * vv
+    f_sp = -2.0 * a2 * tv + 4.0 * b2 * ll * pp - c3s * lv
+    z = jnp.zeros_like(s)
+    rows = [  # d2F / du2, features in the order above
+        [f_ss, f_sl, f_sp, b1 * ll, -a1, -2.0 * a2 * pp, c1s, -c3s * pp, b1 * ll],
+        [f_sl, z, 4.0 * b1 * pp, b, z, z, z, z, b],
+        [f_sp, 4.0 * b1 * pp, 4.0 * b1 * ll, z, z, -2.0 * a1, z, -c3, z],
+        [b1 * ll, b, z, z, z, z, z, z, z],
+        [-a1, z, z, z, z, z, z, z, z],
+        [-2.0 * a2 * pp, z, -2.0 * a1, z, z, z, z, z, z],
+        [c1s, z, z, z, z, z, z, z, z],
+        [-c3s * pp, z, -c3, z, z, z, z, z, z],
+        [b1 * ll, b, z, z, z, z, z, z, z],
+    ]
+    f2 = jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+    o = jnp.zeros_like(r)
+    grads = [  # du / d(r, r', r'')
+        (2.0 * r, o, o),
+        (lam, o, o),
+        (v, r, o),
+        (acc, o, r),
+        (jnp.cross(acc, lam), o, lxr),
+        (jnp.cross(v, lam), lxr, o),
+        (o, o, lam),
+        (o, lam, o),
+        (o, 2.0 * v, o),
+    ]
+    g = jnp.stack([jnp.concatenate(d, axis=-1) for d in grads], axis=-2)
+    w = jnp.einsum("...ip,...iq->...pq", g, jnp.einsum("...ij,...jq->...iq", f2, g))
+    eye = jnp.eye(3, dtype=y.dtype)
+    kt = jnp.swapaxes(_skew(lam), -1, -2)  # d2 (lam . (r x w)) / dr dw
+
+    def e(c):
+        return c[..., None, None] * eye
+
+    rv = e(f_p) + (-2.0 * a1 * pp)[..., None, None] * kt
+    ra = e(b * ll) - a[..., None, None] * kt
+    w = w.at[..., 0:3, 0:3].add(e(2.0 * f_s)).at[..., 3:6, 3:6].add(e(2.0 * b * ll))
+    w = w.at[..., 0:3, 3:6].add(rv).at[..., 3:6, 0:3].add(jnp.swapaxes(rv, -1, -2))
+    return w.at[..., 0:3, 6:9].add(ra).at[..., 6:9, 0:3].add(jnp.swapaxes(ra, -1, -2))
+
+
+def _right_end(x: Array) -> Array:
+    """`(rdot1, rddot1)` `(6,)` from `(delta, omega_1, alpha_1)` `(9,)` (`_right_data`)."""
+    return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
+
+
+def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
+    """`y = (r, r', r'')` `(S, g, 9)` at the nodes of `basis`, `dy / d unknowns` `(S, g, 9, 18)`."""
+    h = z[:, -1]
+    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]  # (S, d, g, m)
+    y = jnp.einsum("sdgm,sml->sgdl", ps, data).reshape(z.shape[0], -1, 9)
+    eye = jnp.eye(3, dtype=z.dtype)
+    h3 = h[:, None, None]
+
+    def times_eye(c):  # (S, d, g) -> (S, g, d, 3, 3)
+        return jnp.einsum("sdg,lk->sgdlk", c, eye)
+
+    def times(c, m):  # (S, d, g), (S, 3, 3) -> (S, g, d, 3, 3)
+        return jnp.einsum("sdg,slk->sgdlk", c, m)
+
+    c4, c5 = ps[..., 4] * h3, ps[..., 5] * h3 * h3  # how rdot1, rddot1 enter y
+    m = [
+        times_eye(ps[..., 1] * h3),
+        times_eye(ps[..., 2] * h3 * h3),
+        times_eye(ps[..., 6]),
+        times_eye(ps[..., 7]),
+        times(c4, dright[:, 0:3, 3:6]) + times(c5, dright[:, 3:6, 3:6]),
+        times(c5, dright[:, 3:6, 6:9]),
+    ]
+    m = jnp.concatenate(m, axis=-1).reshape(*y.shape[:2], 9, 18)
+    return y, m, (c4, c5)
+
+
+def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
+    """Residuals `(S, 36)`, and the gradient `(S, 18)` and Hessian `(S, 18, 18)` of
+    each segment's energy `E = |res|^2 / 2` in its 18 unknowns (`z[:, :18]`).
+
+    With `y_g = (r, r', r'')` at node `g`, linear in the unknowns except through the
+    right-end data `rho = _right_end(delta, omega_1, alpha_1)`, and
+    `M_g = d y_g / d unknowns`:
+    `dE = sum_g M_g^T A_g^T l_g` and
+    `d2E = sum_g M_g^T (s_g^2 A_g^T A_g + W_g) M_g + sum_i mu_i d2 rho_i`, where
+    `A_g = d alpha / d y` at `y_g`, `l_g = s_g^2 alpha_g` (`s_g^2 = h w_g`), `W_g`
+    the Hessian of `l_g . alpha(y)` (`_node_alpha_hessian`) and `mu = dE / d rho`.
+    Forming `s_g^2 A^T A + W` per node first and contracting once: the
+    Gauss-Newton part `J^T J` apart (a `(36, 18)` Jacobian, then its square) cost
+    ~14k more multiply-adds per segment.
+    """
+    _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+    h = z[:, -1]
+    hh = h[:, None]
+    w0, a0, b0, b1 = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12]
+    w1, a1, delta = z[:, 12:15], z[:, 15:18], z[:, _Z_DELTA]
+    xr = jnp.concatenate([delta, w1, a1], axis=-1)
+    rdot1, rddot1 = _right_data(delta, w1, a1)
+    dright = jax.vmap(jax.jacfwd(_right_end))(xr)  # (S, 6, 9)
+    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
+    ys, m, (c4, c5) = _node_inputs(z, _BASIS_AT_NODES, jnp.stack(data, axis=1), dright)
+    alpha = _node_alpha(ys)  # (S, g, 3)
+    jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
+    sw2 = hh * weights[None, :]  # s_g^2
+    res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
+    lam = sw2[..., None] * alpha  # dE / d alpha_g
+    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam)  # dE / d y_g
+    grad = jnp.einsum("sgjq,sgj->sq", m, grad_y)
+    curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
+    curv = curv + _node_alpha_hessian(ys, lam)
+    # (C M) as nine broadcast products and M^T (C M) as one (18, 108) @ (108, 18)
+    # matmul per segment: 1.1 + 5.4 ms at 999 segments against 2.4 + 7.9 ms for the
+    # two einsums (float64, 2-core CPU).
+    cm = sum(curv[..., :, j, None] * m[..., j, None, :] for j in range(9))
+    flat = (z.shape[0], -1, 18)
+    hess = jnp.matmul(jnp.swapaxes(m.reshape(flat), 1, 2), cm.reshape(flat))
+    grad_y = grad_y.reshape(*ys.shape[:2], 3, 3)
+    mu = jnp.concatenate(
+        [jnp.einsum("sdg,sgdl->sl", c4, grad_y), jnp.einsum("sdg,sgdl->sl", c5, grad_y)], -1
+    )
+    # mu . rho: rdot1 = J_r(delta)^-1 omega_1 =: D omega_1 is linear, and rddot1 =
+    # D^T-weighted (alpha_1 - C(rdot1, rdot1)) with C quadratic (`_right_data`), so
+    # only the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D, lam' = D^T mu_2,
+    # the r'-block of `_node_alpha_hessian` at (delta, rdot1). (`jax.hessian` of
+    # `_right_end` here took 7 s to compile.)
+    dmat = dright[:, 0:3, 3:6]
+    lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
+    y_c = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)
+    w_c = _node_alpha_hessian(y_c, lam_c)[:, 3:6, 3:6]
+    h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
+    return res, grad, hess.at[:, 12:15, 12:15].add(h_rho)
+
+
 @jax.custom_jvp
 def _segments(z: Array) -> Array:
     """`_one_segment` over `(n-1, _Z_SIZE)` inputs, with a block-sparse derivative.
@@ -394,6 +566,36 @@ class _Problem(eqx.Module):
     def scaled_objective(self, y: Array) -> Array:
         res = self.scaled_residuals(y)
         return 0.5 * jnp.sum(res * res)
+
+
+def _newton_system(y: Array, problem: _Problem):
+    """`(f, (grad, (diag, lower, upper)))` of the scaled objective, for `BlockNewton`."""
+    mask, scale = problem.mask, problem.scale
+    free = (~mask).astype(y.dtype)
+    rs2 = problem.residual_scale**2
+    xe = problem.effective(y * scale)
+    z = _segment_inputs(xe, problem.deltas, jnp.diff(problem.times))
+    res, gz, hess = _segment_newton(z)
+    pin = jnp.where(mask, y - problem.fixed / scale, 0.0)
+    f = 0.5 * (rs2 * jnp.sum(res * res) + jnp.sum(pin * pin))
+    gz = rs2 * gz  # (S, 18), in x
+    n, b = y.shape
+    grad = jnp.zeros((n, b), y.dtype).at[:-1].add(gz[:, :b]).at[1:, :6].add(gz[:, b:])
+    grad = free * scale * grad + pin
+    hess = rs2 * hess
+    hll, hlr, hrr = hess[:, :b, :b], hess[:, :b, b:], hess[:, b:, b:]
+    zero = jnp.zeros((n - 1, b, b), y.dtype)
+    hlr = zero.at[:, :, :6].set(hlr)
+    hrr = zero.at[:, :6, :6].set(hrr)
+    diag = jnp.zeros((n, b, b), y.dtype).at[:-1].add(hll).at[1:].add(hrr)
+    upper = jnp.zeros((n, b, b), y.dtype).at[:-1].set(hlr)
+    lower = jnp.zeros((n, b, b), y.dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    # in y = x / scale, and pinned unknowns decoupled with unit curvature
+    fs = free * scale
+    diag = diag * fs[:, :, None] * fs[:, None, :] + jax.vmap(jnp.diag)(mask.astype(y.dtype))
+    upper = upper * fs[:, :, None] * jnp.roll(fs, -1, axis=0)[:, None, :]
+    lower = lower * fs[:, :, None] * jnp.roll(fs, 1, axis=0)[:, None, :]
+    return f, (grad, (diag, lower, upper))
 
 
 def _objective(y, problem: _Problem):
@@ -570,32 +772,30 @@ def _end_velocity(v, name: str, dtype) -> Array:
     return v
 
 
-def default_solver(dtype) -> optx.LevenbergMarquardt:
+def default_solver(dtype) -> BlockNewton:
     """The solver `fit_minimal_acceleration` uses for keys of `dtype`.
 
-    `optimistix.LevenbergMarquardt` with the banded normal-equations solver
-    `BlockTridiagonalNormal`; build your own the same way to change tolerances
-    (a dense linear solver would make each step O(n^3)).
+    `BlockNewton`: damped Newton steps on the exact, block-tridiagonal Hessian of
+    `J` (`_segment_newton`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
+    trust region. Build your own to change tolerances.
     """
-    # Levenberg-Marquardt on the residuals whose squares sum to J, each step a banded
-    # normal-equations solve. Rejected: plain Newton on grad J = 0 with the same
-    # banded solver (quadratic, 5 steps at 90-degree steps) diverged from the
-    # Catmull-Rom start at 150-degree steps (J grew to 3e17); the trust region of
-    # LM makes every step a descent step.
-    # Tolerances on the step and the energy change: J converges quadratically, so
-    # at 1e-8 (16 steps on 100 keys at 60 degrees) J is already at machine
-    # precision (measured: equal to the 1e-13 solution to 4e-16 relative from 1e-4
-    # on), and the unknowns are within ~1e-8 of the limit.
-    # The search: the first damping 1e-3 (the scaled normal matrix is of order one,
-    # `_Problem.scale`) and rounding-level ties accepted (`_TrustRegion`). Measured on
-    # walks of 10-1000 keys with 10-175 degree steps (12 key sets, 1e-8): 1549 steps
-    # in all with optimistix's search (12-19 at 10-60 degrees, 176-256 at 175), 978
-    # with ties accepted, 912 with the first damping 1e-3 too (7-11 at 10-60 degrees,
-    # 116-175 at 175: there Gauss-Newton converges linearly, at a rate ~0.7).
+    # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
+    # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
+    # - optimistix.LevenbergMarquardt (Gauss-Newton, colored probing of J^T J): 775
+    #   steps in all, 12-19 at 10-60 degrees, 183 and 256 (not converged) at 175.
+    # - the same with the first damping 1e-3 and rounding-level ties accepted: 468,
+    #   7-11 at 10-60 degrees, 116-175 at 175, where Gauss-Newton converges
+    #   linearly (rate ~0.7: the curvature term it drops is large).
+    # - BlockNewton: 127, 5 at 10-60 degrees, 12-29 at 175; J equal to 13 digits.
+    # A Newton step costs ~1.8x a Gauss-Newton one (the Hessian's second-order part,
+    # `_node_alpha_hessian`); fits of 1000 keys at 60 degrees 343 ms (LM, 11 steps)
+    # against ~290 ms (5 steps), a vmapped 1000 x 20 keys 7.3 s against 6.4 s.
+    # Rejected earlier: undamped Newton, which diverged from the Catmull-Rom start at
+    # 150-degree steps (J grew to 3e17).
+    # Tolerances on the step and the energy change: J converges quadratically, and
+    # at 1e-8 it is at machine precision and the unknowns within ~1e-8 of the limit.
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol, linear_solver=BlockTridiagonalNormal())
-    search = _TrustRegion(initial_step_size=1e3, rounding=100.0)
-    return eqx.tree_at(lambda s: s.search, solver, search)
+    return BlockNewton(rtol=tol, atol=tol)
 
 
 def fit_minimal_acceleration(
@@ -621,7 +821,7 @@ def fit_minimal_acceleration(
     - `start_velocity`, `end_velocity`: optional world-frame angular velocities
       (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
       (zero angular acceleration).
-    - `solver`: `None` (Levenberg-Marquardt with the banded solver), any optimistix root
+    - `solver`: `None` (`default_solver`: `BlockNewton`), any optimistix root
       finder (applied to `grad J`), minimiser (to `J`) or least-squares solver
       (to the residuals whose squares sum to `J`); or a jaxopt solver instance
       built with `fun=None` / `residual_fun=None` (e.g. `jaxopt.LBFGS(fun=None)`,
@@ -706,7 +906,18 @@ def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     # stopped values; this adjoint serves direct callers of `_solve` only. Its Jacobian
     # (the Hessian of J) is block tridiagonal: the dense default would be O(n^3).
     adjoint = optx.ImplicitAdjoint(linear_solver=BlockTridiagonal())
-    if isinstance(solver, optx.AbstractRootFinder):
+    if isinstance(solver, BlockNewton):
+        sol = optx.minimise(
+            _newton_system,
+            solver,
+            y0,
+            problem,
+            has_aux=True,
+            max_steps=max_steps,
+            throw=throw,
+            adjoint=adjoint,
+        )
+    elif isinstance(solver, optx.AbstractRootFinder):
         sol = optx.root_find(
             _gradient, solver, y0, problem, max_steps=max_steps, throw=throw, adjoint=adjoint
         )
@@ -727,44 +938,17 @@ def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
 
 
 class _TrustRegion(optx.ClassicalTrustRegion):
-    """`optimistix.ClassicalTrustRegion` in the dtype of `y`, optionally noise-aware.
+    """`optimistix.ClassicalTrustRegion` whose step size has the dtype of `y`.
 
     The original starts from `jnp.array(1.0)`, float64 once x64 is enabled, which
     turns the damped operator of a float32 Levenberg-Marquardt solve into float64
     and lineax then rejects the float32 right-hand side.
-
-    - `initial_step_size`: the first step size (for Levenberg-Marquardt, the
-      inverse of the first damping).
-    - `rounding`: a step whose predicted and actual changes of the loss are both
-      within `rounding * eps * loss` is accepted. Near the optimum the actual change
-      is rounding noise, about as often up as down; the classical rule rejects the
-      ups and shrinks the step, so the solve spent its last steps rejecting
-      (measured: 5 of 11 steps at 30-degree steps; at 175 degrees and 1000 keys it
-      never met the tolerance in 256 steps). `0` is the classical rule.
     """
-
-    initial_step_size: float = 1.0
-    rounding: float = 0.0
 
     def init(self, y, f_info_struct):
         state = super().init(y, f_info_struct)
         dtype = jax.tree_util.tree_leaves(y)[0].dtype
-        step_size = jnp.asarray(self.initial_step_size, dtype)
-        return eqx.tree_at(lambda s: s.step_size, state, step_size)
-
-    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        step_size, accept, result, new_state = super().step(
-            first_step, y, y_eval, f_info, f_eval_info, state
-        )
-        if self.rounding:
-            predicted = self.predict_reduction(y_eval - y, f_info)  # y: one array here
-            f_min = f_info.as_min()
-            noise = self.rounding * jnp.finfo(predicted.dtype).eps * jnp.abs(f_min)
-            tie = (f_eval_info.as_min() - f_min <= noise) & (-predicted <= noise)
-            step_size = jnp.where(tie & ~accept, state.step_size, step_size)
-            new_state = eqx.tree_at(lambda s: s.step_size, new_state, step_size)
-            accept = accept | tie
-        return step_size, accept, result, new_state
+        return eqx.tree_at(lambda s: s.step_size, state, state.step_size.astype(dtype))
 
 
 def _trust_region_in_dtype(solver):

@@ -28,6 +28,7 @@ from __future__ import annotations
 from fractions import Fraction
 from math import factorial
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -81,6 +82,23 @@ def coefficients(s: Array) -> tuple[Array, Array, Array, Array]:
         small, _horner(_BS, ss), ((1.0 - cs) * th - 3.0 * (th - sn)) / (2.0 * t2 * t2 * th)
     )
     return a, b, da, db
+
+
+def coefficient_derivatives(s: Array) -> tuple[Array, Array, Array, Array]:
+    """Second and third derivatives of `a(s)` and `b(s)`: `(a2, b2, a3, b3)`.
+
+    Forward mode through `coefficients` (series and closed form alike).
+    """
+
+    def first(x):
+        return coefficients(x)[2:]
+
+    def second(x):
+        return jax.jvp(first, (x,), (jnp.ones_like(x),))[1]
+
+    a2, b2 = second(s)
+    a3, b3 = jax.jvp(second, (s,), (jnp.ones_like(s),))[1]
+    return a2, b2, a3, b3
 
 
 def inverse_coefficient(s: Array) -> Array:

@@ -1,0 +1,139 @@
+"""A damped Newton minimiser for objectives with block-tridiagonal Hessians.
+
+`BlockNewton` is an `optimistix.AbstractMinimiser`: Levenberg-Marquardt's trust
+region (Moré 1978; the acceptance rule and constants of
+`optimistix.ClassicalTrustRegion`, Gould et al. 2005) around the *exact* Newton
+step `(H + lambda I) d = -g`, solved by block Thomas elimination in O(n b^3).
+
+The objective supplies its own derivatives: `fn(y, args)` returns
+`(f, (grad, (diag, lower, upper)))` with `y` and `grad` of shape `(n, b)` and
+the Hessian's blocks `(n, b, b)` (`lower[0]` and `upper[-1]` zero), so each
+step costs one evaluation of the objective with its derivatives and one banded
+solve, and no Hessian-vector probing. Use it through `optimistix.minimise(fn,
+BlockNewton(...), y0, args, has_aux=True)`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from ._banded import block_thomas
+
+
+def block_matvec(blocks: tuple[Array, Array, Array], v: Array) -> Array:
+    """`H v` for the block-tridiagonal `H` given by `(diag, lower, upper)`; `v` is `(n, b)`."""
+    diag, lower, upper = blocks
+    out = jnp.einsum("nij,nj->ni", diag, v)
+    out = out.at[1:].add(jnp.einsum("nij,nj->ni", lower[1:], v[:-1]))
+    return out.at[:-1].add(jnp.einsum("nij,nj->ni", upper[:-1], v[1:]))
+
+
+class _State(eqx.Module):
+    first_step: Bool[Array, ""]
+    y_eval: Array
+    f: Float[Array, ""]
+    grad: Array
+    hessian: tuple[Array, Array, Array]
+    damping: Float[Array, ""]
+    terminate: Bool[Array, ""]
+    result: optx.RESULTS
+    num_accepted_steps: Int[Array, ""]
+
+
+class BlockNewton(optx.AbstractMinimiser):
+    """Damped Newton with a trust region, for block-tridiagonal Hessians.
+
+    **Arguments:**
+
+    - `rtol`, `atol`: stop when an accepted step and the change of `f` are both
+      below `atol + rtol * |.|` (optimistix's Cauchy criterion, max norm).
+    - `initial_damping`: `lambda` of the first step; it is divided by 3.5 after
+      a step that the quadratic model predicted well (ratio > 0.99) and
+      multiplied by 4 after a rejected one (ratio < 0.01).
+    - `rounding`: a step whose predicted and actual changes of `f` are both
+      within `rounding * eps * |f|` is accepted: near the optimum the actual
+      change is rounding noise (see `_minimal._TrustRegion`).
+
+    `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))` (module
+    docstring). Indefinite Hessians are allowed: a step the model does not
+    predict to descend is rejected and the damping grows until it does.
+    """
+
+    rtol: float
+    atol: float
+    norm: Any = optx.max_norm
+    initial_damping: float = 1e-4
+    rounding: float = 100.0
+    decrease: float = 100.0
+    increase: float = 10.0
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
+        del fn, args, options, f_struct, tags
+        grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct)
+        return _State(
+            first_step=jnp.array(True),
+            y_eval=y,
+            f=jnp.zeros((), y.dtype),
+            grad=grad,
+            hessian=hessian,
+            damping=jnp.asarray(self.initial_damping, y.dtype),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            num_accepted_steps=jnp.array(0),
+        )
+
+    def step(self, fn, y, args, options, state: _State, tags):
+        del options, tags
+        f_eval, (grad_eval, hessian_eval) = fn(state.y_eval, args)
+        diff = state.y_eval - y
+        predicted = jnp.sum(state.grad * diff) + 0.5 * jnp.sum(
+            diff * block_matvec(state.hessian, diff)
+        )
+        actual = f_eval - state.f
+        noise = self.rounding * jnp.finfo(y.dtype).eps * jnp.abs(state.f)
+        descends = predicted < 0
+        tie = (actual <= noise) & (-predicted <= noise)
+        accept = ((actual <= 0.01 * predicted) & descends) | tie | state.first_step
+        accept = accept & jnp.isfinite(f_eval)
+        good = (actual < 0.99 * predicted) & descends & ~state.first_step
+        damping = jnp.where(good, state.damping / self.decrease, state.damping)
+        damping = jnp.where(accept, damping, self.increase * state.damping)
+
+        def pick(new, old):
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
+
+        y_new = pick(state.y_eval, y)
+        f_new = pick(f_eval, state.f)
+        grad_new = pick(grad_eval, state.grad)
+        hessian_new = pick(hessian_eval, state.hessian)
+        small_step = self.norm(jnp.abs(diff) / (self.atol + self.rtol * jnp.abs(y_new))) < 1
+        small_change = jnp.abs(actual) < self.atol + self.rtol * jnp.abs(f_new)
+        terminate = accept & ~state.first_step & small_step & small_change
+
+        diag, lower, upper = hessian_new
+        eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
+        step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
+        new_state = _State(
+            first_step=jnp.array(False),
+            y_eval=y_new + step,
+            f=f_new,
+            grad=grad_new,
+            hessian=hessian_new,
+            damping=damping,
+            terminate=terminate,
+            result=optx.RESULTS.successful,
+            num_accepted_steps=state.num_accepted_steps + accept.astype(int),
+        )
+        return y_new, new_state, (grad_new, hessian_new)
+
+    def terminate(self, fn, y, args, options, state: _State, tags):
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state: _State, tags, result):
+        return y, aux, {"num_accepted_steps": state.num_accepted_steps}

@@ -1,0 +1,123 @@
+"""The default solver: `BlockNewton` and the exact segment Hessians it is given."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from quatjax import splines as qs
+from quatjax.splines import _minimal as m
+from quatjax.splines._newton import block_matvec
+from quatjax.splines._so3 import coefficient_derivatives, coefficients
+
+from .test_splines import walk
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("scale", [1e-4, 0.3, 0.99, 1.01, 2.5])
+def test_node_alpha_hessian_equals_autodiff(dtype, scale):
+    """The closed form against `jax.hessian`, on both sides of the series threshold."""
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(200, 9))
+    r = y[:, 0:3] / np.linalg.norm(y[:, 0:3], axis=-1, keepdims=True)
+    y[:, 0:3] = r * scale * rng.uniform(0.9, 1.1, size=(200, 1))  # |r| near `scale`
+    y, lam = jnp.asarray(y, dtype), jnp.asarray(rng.normal(size=(200, 3)), dtype)
+    got = jax.jit(m._node_alpha_hessian)(y, lam)
+    ref = jax.jit(jax.vmap(jax.hessian(lambda yy, ll: ll @ m._node_alpha(yy))))(y, lam)
+    tol = 2e-13 if dtype == jnp.float64 else 2e-5
+    assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
+
+
+def test_coefficient_derivatives_are_continuous_and_right():
+    s = jnp.asarray([1e-6, 0.5, 1.0 - 1e-9, 1.0 + 1e-9, 3.0, 20.0])
+    a2, b2, a3, b3 = coefficient_derivatives(s)
+
+    def d(k, i):  # k-th derivative of coefficient i by nested jax.grad
+        f = lambda x: coefficients(x)[i]  # noqa: E731
+        for _ in range(k):
+            f = jax.grad(f)
+        return jax.vmap(f)(s)
+
+    for got, ref in ((a2, d(2, 0)), (b2, d(2, 1)), (a3, d(3, 0)), (b3, d(3, 1))):
+        np.testing.assert_allclose(got, ref, rtol=1e-9)
+    # series and closed form meet at s = 1
+    np.testing.assert_allclose(a3[2], a3[3], rtol=1e-7)
+    np.testing.assert_allclose(b3[2], b3[3], rtol=1e-7)
+
+
+@pytest.mark.parametrize("step", [30, 120, 175])
+def test_segment_gradient_and_hessian_equal_autodiff(step):
+    n = 12
+    times, keys = walk(n, step, seed=3)
+    c = qs.fit_minimal_acceleration(times, keys)
+    rng = np.random.default_rng(1)
+    x = np.zeros((n, m.BLOCK))
+    x[:, 0:3], x[:, 3:6] = c.velocities, c.accelerations
+    x = x + 0.3 * rng.normal(size=x.shape)  # away from the optimum: curvature matters
+    deltas = 2.0 * m._rel_log(c.keys[:-1], c.keys[1:])
+    z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))
+    res, grad, hess = jax.jit(m._segment_newton)(z)
+
+    def energy(u, zz):
+        return m._segment_energy(jnp.concatenate([u, zz[18:]]))
+
+    ref_r = jax.jit(jax.vmap(m._one_segment))(z)
+    np.testing.assert_allclose(res, ref_r, rtol=1e-12, atol=1e-12)
+    ref_g = jax.jit(jax.vmap(jax.grad(energy)))(z[:, :18], z)
+    ref_h = jax.jit(jax.vmap(jax.hessian(energy)))(z[:, :18], z)
+    assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
+    assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
+    # the Gauss-Newton part alone is measurably different (what Newton adds)
+    jac = jax.jit(m._segment_jacobian)(z)[..., :18]
+    gn = jnp.einsum("srp,srq->spq", jac, jac)
+    assert float(jnp.max(jnp.abs(gn - ref_h)) / jnp.max(jnp.abs(ref_h))) > 1e-3
+
+
+def test_block_matvec_is_the_dense_product():
+    rng = np.random.default_rng(2)
+    n, b = 5, 3
+    diag, lower, upper = (jnp.asarray(rng.normal(size=(n, b, b))) for _ in range(3))
+    lower, upper = lower.at[0].set(0.0), upper.at[-1].set(0.0)
+    dense = np.zeros((n * b, n * b))
+    for i in range(n):
+        dense[i * b : i * b + b, i * b : i * b + b] = diag[i]
+        if i > 0:
+            dense[i * b : i * b + b, (i - 1) * b : i * b] = lower[i]
+        if i < n - 1:
+            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = upper[i]
+    v = rng.normal(size=(n, b))
+    np.testing.assert_allclose(
+        block_matvec((diag, lower, upper), jnp.asarray(v)).reshape(-1), dense @ v.reshape(-1)
+    )
+
+
+@pytest.mark.parametrize("step", [60, 175])
+def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
+    times, keys = walk(30, step, seed=12)
+    c = qs.fit_minimal_acceleration(times, keys)
+    assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
+    steps = int(c.stats["num_steps"])
+    # measured: 5 steps at 10-60 degrees, 12-29 at 175 (Gauss-Newton: 7-11 and 116-256)
+    assert steps <= (7 if step == 60 else 40), steps
+    lm = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12, linear_solver=qs.BlockTridiagonalNormal())
+    ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=2000)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(c.velocities, ref.velocities, atol=1e-6)
+
+
+def test_newton_recovers_from_a_bad_start():
+    """A start far from the optimum (indefinite Hessian): the trust region still descends."""
+    n = 10
+    times, keys = walk(n, 150, seed=4)
+    keys = jnp.asarray(qs._curve.unflip(jnp.asarray(keys)))
+    mask = np.zeros((n, m.BLOCK), bool)
+    mask[-1, 6:] = True
+    mask[[0, -1], 3:6] = True
+    problem = m._Problem(jnp.asarray(times), keys, jnp.asarray(mask), jnp.zeros((n, m.BLOCK)))
+    x0 = jnp.asarray(np.random.default_rng(5).normal(size=(n, m.BLOCK)) * 5.0)
+    x0 = problem.effective(x0)
+    x, result, _ = m._solve(problem, x0, None, 256, False)
+    assert result == optx.RESULTS.successful
+    ref = qs.fit_minimal_acceleration(times, keys)
+    np.testing.assert_allclose(2.0 * float(problem.objective(x)), float(qs.energy(ref)), rtol=1e-9)
