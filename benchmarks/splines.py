@@ -255,7 +255,7 @@ def markdown(results) -> str:
         out.append(f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |")
     out.append("\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`):\n")
     out.append(
-        "| keys | quatjax fit (ms) | LM steps | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
+        "| keys | quatjax fit (ms) | solver steps | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
         "| ---: | ---: | ---: | ---: | ---: | ---: |"
     )
     for r in results["fit"]:
