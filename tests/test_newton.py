@@ -14,6 +14,21 @@ from quatjax.splines._so3 import coefficient_derivatives, coefficients
 from .test_splines import walk
 
 
+def _segment_energy_in_unknowns(u, z):
+    return m._segment_energy(jnp.concatenate([u, z[18:]]))
+
+
+# jitted once per module, so that the parametrised tests share their compilations
+_alpha_hessian = jax.jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
+_closed_alpha_hessian = jax.jit(m._node_alpha_hessian)
+_segment_newton = jax.jit(m._segment_newton)
+_energy_grad = jax.jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
+_energy_hessian = jax.jit(jax.vmap(jax.hessian(_segment_energy_in_unknowns)))
+_residuals = jax.jit(jax.vmap(m._one_segment))
+_jacobian = jax.jit(m._segment_jacobian)
+N_KEYS = 12  # one key count for every fit here: one compilation
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("scale", [1e-4, 0.3, 0.99, 1.01, 2.5])
 def test_node_alpha_hessian_equals_autodiff(dtype, scale):
@@ -23,8 +38,8 @@ def test_node_alpha_hessian_equals_autodiff(dtype, scale):
     r = y[:, 0:3] / np.linalg.norm(y[:, 0:3], axis=-1, keepdims=True)
     y[:, 0:3] = r * scale * rng.uniform(0.9, 1.1, size=(200, 1))  # |r| near `scale`
     y, lam = jnp.asarray(y, dtype), jnp.asarray(rng.normal(size=(200, 3)), dtype)
-    got = jax.jit(m._node_alpha_hessian)(y, lam)
-    ref = jax.jit(jax.vmap(jax.hessian(lambda yy, ll: ll @ m._node_alpha(yy))))(y, lam)
+    got = _closed_alpha_hessian(y, lam)
+    ref = _alpha_hessian(y, lam)
     tol = 2e-13 if dtype == jnp.float64 else 2e-5
     assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
 
@@ -48,28 +63,20 @@ def test_coefficient_derivatives_are_continuous_and_right():
 
 @pytest.mark.parametrize("step", [30, 120, 175])
 def test_segment_gradient_and_hessian_equal_autodiff(step):
-    n = 12
-    times, keys = walk(n, step, seed=3)
-    c = qs.fit_minimal_acceleration(times, keys)
+    times, keys = walk(N_KEYS, step, seed=3)
+    keys = qs._curve.unflip(jnp.asarray(keys))
     rng = np.random.default_rng(1)
-    x = np.zeros((n, m.BLOCK))
-    x[:, 0:3], x[:, 3:6] = c.velocities, c.accelerations
-    x = x + 0.3 * rng.normal(size=x.shape)  # away from the optimum: curvature matters
-    deltas = 2.0 * m._rel_log(c.keys[:-1], c.keys[1:])
+    x = rng.normal(size=(N_KEYS, m.BLOCK))  # anywhere: curvature matters away from the optimum
+    x[:, 0:3] += np.asarray(2.0 * m._key_tangents(jnp.asarray(times), keys))
+    deltas = 2.0 * m._rel_log(keys[:-1], keys[1:])
     z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))
-    res, grad, hess = jax.jit(m._segment_newton)(z)
-
-    def energy(u, zz):
-        return m._segment_energy(jnp.concatenate([u, zz[18:]]))
-
-    ref_r = jax.jit(jax.vmap(m._one_segment))(z)
-    np.testing.assert_allclose(res, ref_r, rtol=1e-12, atol=1e-12)
-    ref_g = jax.jit(jax.vmap(jax.grad(energy)))(z[:, :18], z)
-    ref_h = jax.jit(jax.vmap(jax.hessian(energy)))(z[:, :18], z)
+    res, grad, hess = _segment_newton(z)
+    np.testing.assert_allclose(res, _residuals(z), rtol=1e-12, atol=1e-12)
+    ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z)
     assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
     assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
     # the Gauss-Newton part alone is measurably different (what Newton adds)
-    jac = jax.jit(m._segment_jacobian)(z)[..., :18]
+    jac = _jacobian(z)[..., :18]
     gn = jnp.einsum("srp,srq->spq", jac, jac)
     assert float(jnp.max(jnp.abs(gn - ref_h)) / jnp.max(jnp.abs(ref_h))) > 1e-3
 
@@ -94,7 +101,7 @@ def test_block_matvec_is_the_dense_product():
 
 @pytest.mark.parametrize("step", [60, 175])
 def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
-    times, keys = walk(30, step, seed=12)
+    times, keys = walk(N_KEYS, step, seed=12)
     c = qs.fit_minimal_acceleration(times, keys)
     assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
     steps = int(c.stats["num_steps"])
@@ -108,7 +115,7 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
 
 def test_newton_recovers_from_a_bad_start():
     """A start far from the optimum (indefinite Hessian): the trust region still descends."""
-    n = 10
+    n = N_KEYS
     times, keys = walk(n, 150, seed=4)
     keys = jnp.asarray(qs._curve.unflip(jnp.asarray(keys)))
     mask = np.zeros((n, m.BLOCK), bool)

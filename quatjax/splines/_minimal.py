@@ -427,9 +427,9 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     `d2E = sum_g M_g^T (s_g^2 A_g^T A_g + W_g) M_g + sum_i mu_i d2 rho_i`, where
     `A_g = d alpha / d y` at `y_g`, `l_g = s_g^2 alpha_g` (`s_g^2 = h w_g`), `W_g`
     the Hessian of `l_g . alpha(y)` (`_node_alpha_hessian`) and `mu = dE / d rho`.
-    Forming `s_g^2 A^T A + W` per node first and contracting once: the
-    Gauss-Newton part `J^T J` apart (a `(36, 18)` Jacobian, then its square) cost
-    ~14k more multiply-adds per segment.
+    `s_g^2 A^T A + W` is formed per node and contracted once; the Gauss-Newton part
+    `J^T J` apart (a `(36, 18)` Jacobian, then its square) is ~14k more
+    multiply-adds per segment (the time difference was within this machine's noise).
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     h = z[:, -1]
@@ -451,8 +451,9 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = curv + _node_alpha_hessian(ys, lam)
     # (C M) as nine broadcast products and M^T (C M) as one (18, 108) @ (108, 18)
-    # matmul per segment: 1.1 + 5.4 ms at 999 segments against 2.4 + 7.9 ms for the
-    # two einsums (float64, 2-core CPU).
+    # matmul per segment: alone 1.1 + 5.4 ms at 999 segments against 2.4 + 7.9 ms for
+    # two einsums (float64, 2-core CPU); inside this function every form measured the
+    # same, ~20 ms of its 50-55 (the per-node arrays go through memory).
     cm = sum(curv[..., :, j, None] * m[..., j, None, :] for j in range(9))
     flat = (z.shape[0], -1, 18)
     hess = jnp.matmul(jnp.swapaxes(m.reshape(flat), 1, 2), cm.reshape(flat))
@@ -513,8 +514,8 @@ class _Problem(eqx.Module):
         `omega` in units of `1 / hbar`, `alpha` of `1 / hbar^2` (hbar: the mean of the
         intervals beside each key), bubbles (already dimensionless) as they are. With
         the residuals scaled by `T^1.5` (`T` the mean interval) the solver's problem
-        does not depend on the unit of time: Levenberg-Marquardt's damping `lambda I`
-        is compared with a normal matrix of order one. Measured before this scaling,
+        does not depend on the unit of time: the damping `lambda I` of `BlockNewton`
+        (or of a Levenberg-Marquardt solver) is compared with a Hessian of order one. Measured before this scaling,
         with the same keys at times in s/120, s/30, s and 30 s: 20-88 steps at
         10-150 degree steps, the fewest at seconds.
         """

@@ -57,8 +57,12 @@ class BlockNewton(optx.AbstractMinimiser):
       a step that the quadratic model predicted well (ratio > 0.99) and
       multiplied by 4 after a rejected one (ratio < 0.01).
     - `rounding`: a step whose predicted and actual changes of `f` are both
-      within `rounding * eps * |f|` is accepted: near the optimum the actual
-      change is rounding noise (see `_minimal._TrustRegion`).
+      within `rounding * eps * |f|` is accepted. Near the optimum the actual
+      change is rounding noise, as often up as down; the classical rule rejects
+      the ups and grows the damping, so a solve spent its last steps rejecting
+      (measured with optimistix's Levenberg-Marquardt on the spline energy: 5 of
+      11 steps at 30-degree steps; at 175 degrees and 1000 keys it never met the
+      tolerance in 256 steps).
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))` (module
     docstring). Indefinite Hessians are allowed: a step the model does not
