@@ -515,9 +515,10 @@ class _Problem(eqx.Module):
         intervals beside each key), bubbles (already dimensionless) as they are. With
         the residuals scaled by `T^1.5` (`T` the mean interval) the solver's problem
         does not depend on the unit of time: the damping `lambda I` of `BlockNewton`
-        (or of a Levenberg-Marquardt solver) is compared with a Hessian of order one. Measured before this scaling,
-        with the same keys at times in s/120, s/30, s and 30 s: 20-88 steps at
-        10-150 degree steps, the fewest at seconds.
+        (or of a Levenberg-Marquardt solver) is compared with a Hessian of order
+        one. Measured before this scaling (optimistix's Levenberg-Marquardt), with
+        the same keys at times in s/120, s/30, s and 30 s: 20-88 steps at 10-150
+        degree steps, the fewest at seconds.
         """
         h = jnp.diff(self.times)
         hbar = 0.5 * (jnp.concatenate([h[:1], h]) + jnp.concatenate([h, h[-1:]]))[:, None]
