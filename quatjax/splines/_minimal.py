@@ -389,31 +389,33 @@ def _right_end(x: Array) -> Array:
 
 
 def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
-    """`y = (r, r', r'')` `(S, g, 9)` at the nodes of `basis`, `dy / d unknowns` `(S, g, 9, 18)`."""
+    """At the nodes of `basis`: `y = (r, r', r'')` `(S, g, 3, 3)` and `dy / d unknowns`.
+
+    The left key's 12 unknowns enter `y_d` as `c[..., d, p] * I_3` (`c`: `(S, g, 3, 4)`,
+    one coefficient per derivative order `d` and unknown group `p` = omega_0,
+    alpha_0, bubble_0, bubble_1); the right key's 6 through the right-end data:
+    `m_right` `(S, g, 3, 3, 6)`. Also how `(rdot1, rddot1)` enter: `(c4, c5)`.
+    """
     h = z[:, -1]
     scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
     ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]  # (S, d, g, m)
-    y = jnp.einsum("sdgm,sml->sgdl", ps, data).reshape(z.shape[0], -1, 9)
-    eye = jnp.eye(3, dtype=z.dtype)
+    y = jnp.einsum("sdgm,sml->sgdl", ps, data)
     h3 = h[:, None, None]
+    left = [ps[..., 1] * h3, ps[..., 2] * h3 * h3, ps[..., 6], ps[..., 7]]
+    c = jnp.moveaxis(jnp.stack(left, axis=-1), 1, 2)  # (S, g, d, 4)
 
-    def times_eye(c):  # (S, d, g) -> (S, g, d, 3, 3)
-        return jnp.einsum("sdg,lk->sgdlk", c, eye)
-
-    def times(c, m):  # (S, d, g), (S, 3, 3) -> (S, g, d, 3, 3)
-        return jnp.einsum("sdg,slk->sgdlk", c, m)
+    def times(cc, mat):  # (S, d, g), (S, 3, 3) -> (S, g, d, 3, 3)
+        return jnp.einsum("sdg,slk->sgdlk", cc, mat)
 
     c4, c5 = ps[..., 4] * h3, ps[..., 5] * h3 * h3  # how rdot1, rddot1 enter y
-    m = [
-        times_eye(ps[..., 1] * h3),
-        times_eye(ps[..., 2] * h3 * h3),
-        times_eye(ps[..., 6]),
-        times_eye(ps[..., 7]),
-        times(c4, dright[:, 0:3, 3:6]) + times(c5, dright[:, 3:6, 3:6]),
-        times(c5, dright[:, 3:6, 6:9]),
-    ]
-    m = jnp.concatenate(m, axis=-1).reshape(*y.shape[:2], 9, 18)
-    return y, m, (c4, c5)
+    m_right = jnp.concatenate(
+        [
+            times(c4, dright[:, 0:3, 3:6]) + times(c5, dright[:, 3:6, 3:6]),
+            times(c5, dright[:, 3:6, 6:9]),
+        ],
+        axis=-1,
+    )
+    return y, c, m_right, (c4, c5)
 
 
 def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
@@ -440,24 +442,34 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     rdot1, rddot1 = _right_data(delta, w1, a1)
     dright = jax.vmap(jax.jacfwd(_right_end))(xr)  # (S, 6, 9)
     data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
-    ys, m, (c4, c5) = _node_inputs(z, _BASIS_AT_NODES, jnp.stack(data, axis=1), dright)
+    y, c, m_right, (c4, c5) = _node_inputs(z, _BASIS_AT_NODES, jnp.stack(data, axis=1), dright)
+    ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
     sw2 = hh * weights[None, :]  # s_g^2
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
     lam = sw2[..., None] * alpha  # dE / d alpha_g
-    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam)  # dE / d y_g
-    grad = jnp.einsum("sgjq,sgj->sq", m, grad_y)
+    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
+    grad_left = jnp.einsum("sgdp,sgdl->spl", c, grad_y).reshape(-1, 12)
+    grad = jnp.concatenate([grad_left, jnp.einsum("sgdlq,sgdl->sq", m_right, grad_y)], -1)
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
-    curv = curv + _node_alpha_hessian(ys, lam)
-    # (C M) as nine broadcast products and M^T (C M) as one (18, 108) @ (108, 18)
-    # matmul per segment: alone 1.1 + 5.4 ms at 999 segments against 2.4 + 7.9 ms for
-    # two einsums (float64, 2-core CPU); inside this function every form measured the
-    # same, ~20 ms of its 50-55 (the per-node arrays go through memory).
-    cm = sum(curv[..., :, j, None] * m[..., j, None, :] for j in range(9))
-    flat = (z.shape[0], -1, 18)
-    hess = jnp.matmul(jnp.swapaxes(m.reshape(flat), 1, 2), cm.reshape(flat))
-    grad_y = grad_y.reshape(*ys.shape[:2], 3, 3)
+    curv = (curv + _node_alpha_hessian(ys, lam)).reshape(*y.shape, 3, 3)  # (S, g, d, l, e, k)
+    # M^T C M with the left block of M Kronecker (`c x I_3`): half the multiply-adds of
+    # the dense (S, g, 9, 18) product and no dense M in memory. The whole function at
+    # 999 segments, back to back: 44-47 ms against 60 with the dense M (einsum,
+    # matmul and broadcast forms of the dense product had all measured the same).
+    t1 = jnp.einsum("sgdp,sgdlek->sgplek", c, curv)  # (S, g, 4, 3, 3, 3)
+    h_ll = jnp.einsum("sgplek,sgeq->splqk", t1, c).reshape(-1, 12, 12)
+    h_lr = jnp.einsum("sgplek,sgekr->splr", t1, m_right).reshape(-1, 12, 6)
+    cm_r = jnp.einsum("sgdlek,sgekr->sgdlr", curv, m_right)
+    h_rr = jnp.einsum("sgdlq,sgdlr->sqr", m_right, cm_r)
+    hess = jnp.concatenate(
+        [
+            jnp.concatenate([h_ll, h_lr], axis=-1),
+            jnp.concatenate([jnp.swapaxes(h_lr, -1, -2), h_rr], axis=-1),
+        ],
+        axis=-2,
+    )
     mu = jnp.concatenate(
         [jnp.einsum("sdg,sgdl->sl", c4, grad_y), jnp.einsum("sdg,sgdl->sl", c5, grad_y)], -1
     )
