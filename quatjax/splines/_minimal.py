@@ -473,10 +473,10 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     mu = jnp.concatenate(
         [jnp.einsum("sdg,sgdl->sl", c4, grad_y), jnp.einsum("sdg,sgdl->sl", c5, grad_y)], -1
     )
-    # mu . rho: rdot1 = J_r(delta)^-1 omega_1 =: D omega_1 is linear, and rddot1 =
-    # D^T-weighted (alpha_1 - C(rdot1, rdot1)) with C quadratic (`_right_data`), so
-    # only the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D, lam' = D^T mu_2,
-    # the r'-block of `_node_alpha_hessian` at (delta, rdot1). (`jax.hessian` of
+    # mu . rho: rdot1 = D omega_1 with D = J_r(delta)^-1 is linear, and rddot1 =
+    # D (alpha_1 - C(rdot1, rdot1)) with C quadratic in rdot1 (`_right_data`), so only
+    # the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
+    # the r'-block of `_node_alpha_hessian` at (delta, rdot1, 0). (`jax.hessian` of
     # `_right_end` here took 7 s to compile.)
     dmat = dright[:, 0:3, 3:6]
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])

@@ -53,9 +53,14 @@ class BlockNewton(optx.AbstractMinimiser):
 
     - `rtol`, `atol`: stop when an accepted step and the change of `f` are both
       below `atol + rtol * |.|` (optimistix's Cauchy criterion, max norm).
-    - `initial_damping`: `lambda` of the first step; it is divided by 3.5 after
-      a step that the quadratic model predicted well (ratio > 0.99) and
-      multiplied by 4 after a rejected one (ratio < 0.01).
+    - `initial_damping`: `lambda` of the first step.
+    - `decrease`, `increase`: `lambda` is divided by `decrease` after a step that
+      the quadratic model predicted well (actual over predicted change > 0.99)
+      and multiplied by `increase` after a rejected one (ratio < 0.01); kept
+      otherwise. The defaults (1e-4, 100, 10) took 134 steps over 15 walks of
+      10-300 keys with 10-175 degree steps; (1e-3, 3.5, 4), the constants of
+      `optimistix.ClassicalTrustRegion`, 176: with the exact Hessian a well
+      predicted step means the damping only slows convergence.
     - `rounding`: a step whose predicted and actual changes of `f` are both
       within `rounding * eps * |f|` is accepted. Near the optimum the actual
       change is rounding noise, as often up as down; the classical rule rejects
