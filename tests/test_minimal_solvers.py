@@ -66,10 +66,10 @@ def test_gradients_by_implicit_differentiation_match_differences():
     """Directional derivatives along random directions in keys, times and start velocity."""
     times, keys = walk(5, 70, seed=7)
     w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
-    # a tight solve, so that the differences measure the derivative, not the tolerance
-    solver = optx.LevenbergMarquardt(
-        rtol=1e-13, atol=1e-13, linear_solver=qs.BlockTridiagonalNormal()
-    )
+    # a tight solve, so that the differences measure the derivative, not the tolerance:
+    # Newton converges quadratically to rounding (a 1e-13 Levenberg-Marquardt solve
+    # ended ~1e-11 from the optimum, differently for each perturbed input)
+    solver = qs.BlockNewton(rtol=1e-13, atol=1e-13)
 
     @jax.jit
     def sample(k, tm, v0):
@@ -80,11 +80,9 @@ def test_gradients_by_implicit_differentiation_match_differences():
     args = (jnp.asarray(keys), jnp.asarray(times), v0)
     grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
     rng = np.random.default_rng(0)
-    # The solve ends within ~1e-11 of the optimum, differently for each perturbed
-    # input (and differently after any change in rounding), so central differences
-    # at h = 1e-4 carried 2e-6 to 1.3e-5 relative noise (measured). The five-point
-    # stencil at h = 1e-3 has truncation ~h^4 and a tenth of that noise: agreement
-    # 6e-10 to 1.1e-8 relative (measured for all three argument groups).
+    # Five-point differences at h = 1e-3 (truncation ~h^4) agree to 2e-12 to 8e-12
+    # relative for all three argument groups (measured); with the Levenberg-Marquardt
+    # solve above they had carried 3e-9 to 1.3e-6 of solver noise.
     h = 1e-3
     for i in range(3):
         d = rng.normal(size=args[i].shape)
@@ -93,4 +91,4 @@ def test_gradients_by_implicit_differentiation_match_differences():
             return sample(*[a + s * d if j == i else a for j, a in enumerate(args)])
 
         fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
-        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-9, atol=1e-12)

@@ -213,8 +213,11 @@ def _node_alpha_jacobian(y: Array) -> Array:
     acceleration `alpha = J_r(r) r'' + 2 p q + b(s) r' x x` (`_so3.body_rates`) is
     linear in `r''`, `d alpha / d r'' = J_r(r) = I - a K + b K^2`, and
     `d alpha / d r' = 2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`;
-    `d alpha / d r` (where `a, b, a', b'` vary) by forward mode, 3 tangents.
-    Forward mode over all 9 inputs: 16.8 ms at 999 segments x 12 nodes, this 7.6 ms.
+    `d alpha / d r` (where `a, b, a', b'` vary, so `a''`, `b''` enter) from the
+    invariant form of `_node_alpha_hessian`. Forward mode over all 9 inputs: 16.8 ms
+    at 999 segments x 12 nodes, with `d alpha / d r` by forward mode (3 tangents)
+    7.6 ms; the closed form made whole fits ~0.4 s quicker to compile and 1000-key
+    fits 177-181 ms against 204-234 (alternating runs).
     """
     r, v = y[..., 0:3], y[..., 3:6]
     a, b, da, db = (c[..., None, None] for c in coefficients(jnp.sum(r * r, axis=-1)))
@@ -228,11 +231,28 @@ def _node_alpha_jacobian(y: Array) -> Array:
     d_v = 2.0 * q[..., :, None] * r[..., None, :] + 2.0 * p * (-da * k + db * kk)
     d_v = d_v + b * (_skew(v) @ k - _skew(x))
 
-    def along_r(t):
-        tangent = jnp.concatenate([jnp.broadcast_to(t, r.shape), jnp.zeros_like(y[..., 3:])], -1)
-        return jax.jvp(_node_alpha, (y,), (tangent,))[1]
-
-    d_r = jax.vmap(along_r, out_axes=-1)(eye)  # (..., 3, 3)
+    # d alpha / d r from the invariant form of `_node_alpha_hessian` with lam = e_k:
+    # row k is 2 F_s r + F_L e_k + F_P r' + F_Q r'' - a (r'' x e_k) - 2 a' p (r' x e_k).
+    acc = y[..., 6:9]
+    s = jnp.sum(r * r, axis=-1)[..., None]
+    a2, b2 = (c[..., None] for c in coefficient_derivatives(s[..., 0])[:2])
+    b0, a1, b1 = b[..., 0], da[..., 0], db[..., 0]
+    p1, qq = p[..., 0], jnp.sum(r * acc, axis=-1, keepdims=True)
+    vv = jnp.sum(v * v, axis=-1, keepdims=True)
+    f_s = (
+        -(b1 * s + b0) * acc
+        - a1 * jnp.cross(r, acc)
+        + b1 * r * qq
+        - 2.0 * a2 * p1 * x
+        + 2.0 * b2 * r * p1 * p1
+        - (2.0 * b2 * s + 3.0 * b1) * p1 * v
+        + b1 * r * vv
+    )
+    f_l = b0 * qq + 2.0 * b1 * p1 * p1 + b0 * vv
+    f_p = -2.0 * a1 * x + 4.0 * b1 * r * p1 - (2.0 * b1 * s + b0) * v
+    d_r = 2.0 * f_s[..., :, None] * r[..., None, :] + f_l[..., None] * eye
+    d_r = d_r + f_p[..., :, None] * v[..., None, :] + (b0 * r)[..., :, None] * acc[..., None, :]
+    d_r = d_r + a * _skew(acc) + 2.0 * a1[..., None] * p * _skew(v)
     return jnp.stack([d_r, d_v, d_a], axis=-2)
 
 
