@@ -219,8 +219,9 @@ def _node_alpha_jacobian(y: Array) -> Array:
     7.6 ms; the closed form made whole fits ~0.4 s quicker to compile and 1000-key
     fits 177-181 ms against 204-234 (alternating runs).
     """
-    r, v = y[..., 0:3], y[..., 3:6]
-    a, b, da, db = (c[..., None, None] for c in coefficients(jnp.sum(r * r, axis=-1)))
+    r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
+    s = jnp.sum(r * r, axis=-1)[..., None]
+    a, b, da, db = (c[..., None, None] for c in coefficients(s[..., 0]))
     k = _skew(r)
     kk = k @ k
     x = jnp.cross(r, v)
@@ -233,8 +234,6 @@ def _node_alpha_jacobian(y: Array) -> Array:
 
     # d alpha / d r from the invariant form of `_node_alpha_hessian` with lam = e_k:
     # row k is 2 F_s r + F_L e_k + F_P r' + F_Q r'' - a (r'' x e_k) - 2 a' p (r' x e_k).
-    acc = y[..., 6:9]
-    s = jnp.sum(r * r, axis=-1)[..., None]
     a2, b2 = (c[..., None] for c in coefficient_derivatives(s[..., 0])[:2])
     b0, a1, b1 = b[..., 0], da[..., 0], db[..., 0]
     p1, qq = p[..., 0], jnp.sum(r * acc, axis=-1, keepdims=True)
@@ -576,13 +575,14 @@ class _Problem(eqx.Module):
         h = jnp.diff(self.times)
         return _segment_coefficients(self.deltas, h, x[:-1], x[1:, :6])
 
+    def segment_inputs(self, x: Array) -> Array:
+        """The per-segment inputs `z` `(n-1, _Z_SIZE)` of the unknowns `x` (fixed ones applied)."""
+        return _segment_inputs(self.effective(x), self.deltas, jnp.diff(self.times))
+
     def residuals(self, x: Array) -> Array:
         """`sqrt(h w_g) alpha(u_g)` per segment and node, and `x - fixed` where fixed."""
-        h = jnp.diff(self.times)
-        xe = self.effective(x)
-        z = _segment_inputs(xe, self.deltas, h)
         pin = jnp.where(self.mask, x - self.fixed, 0.0)
-        return jnp.concatenate([_segments(z).reshape(-1), pin.reshape(-1)])
+        return jnp.concatenate([_segments(self.segment_inputs(x)).reshape(-1), pin.reshape(-1)])
 
     def objective(self, x: Array) -> Array:
         res = self.residuals(x)
@@ -591,11 +591,9 @@ class _Problem(eqx.Module):
     def scaled_residuals(self, y: Array) -> Array:
         """The residuals the solvers see, in the scaled unknowns `y = x / scale`."""
         scale = self.scale
-        h = jnp.diff(self.times)
-        xe = self.effective(y * scale)
-        z = _segment_inputs(xe, self.deltas, h)
+        res = self.residual_scale * _segments(self.segment_inputs(y * scale))
         pin = jnp.where(self.mask, y - self.fixed / scale, 0.0)
-        return jnp.concatenate([self.residual_scale * _segments(z).reshape(-1), pin.reshape(-1)])
+        return jnp.concatenate([res.reshape(-1), pin.reshape(-1)])
 
     def scaled_objective(self, y: Array) -> Array:
         res = self.scaled_residuals(y)
@@ -605,31 +603,41 @@ class _Problem(eqx.Module):
 def _newton_system(y: Array, problem: _Problem):
     """`(f, (grad, (diag, lower, upper)))` of the scaled objective, for `BlockNewton`."""
     mask, scale = problem.mask, problem.scale
-    free = (~mask).astype(y.dtype)
     rs2 = problem.residual_scale**2
-    xe = problem.effective(y * scale)
-    z = _segment_inputs(xe, problem.deltas, jnp.diff(problem.times))
-    res, gz, hess = _segment_newton(z)
+    res, gz, hess = _segment_newton(problem.segment_inputs(y * scale))
     pin = jnp.where(mask, y - problem.fixed / scale, 0.0)
     f = 0.5 * (rs2 * jnp.sum(res * res) + jnp.sum(pin * pin))
-    gz = rs2 * gz  # (S, 18), in x
-    n, b = y.shape
-    grad = jnp.zeros((n, b), y.dtype).at[:-1].add(gz[:, :b]).at[1:, :6].add(gz[:, b:])
-    grad = free * scale * grad + pin
-    hess = rs2 * hess
-    hll, hlr, hrr = hess[:, :b, :b], hess[:, :b, b:], hess[:, b:, b:]
-    zero = jnp.zeros((n - 1, b, b), y.dtype)
-    hlr = zero.at[:, :, :6].set(hlr)
-    hrr = zero.at[:, :6, :6].set(hrr)
-    diag = jnp.zeros((n, b, b), y.dtype).at[:-1].add(hll).at[1:].add(hrr)
-    upper = jnp.zeros((n, b, b), y.dtype).at[:-1].set(hlr)
-    lower = jnp.zeros((n, b, b), y.dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
-    # in y = x / scale, and pinned unknowns decoupled with unit curvature
-    fs = free * scale
-    diag = diag * fs[:, :, None] * fs[:, None, :] + jax.vmap(jnp.diag)(mask.astype(y.dtype))
-    upper = upper * fs[:, :, None] * jnp.roll(fs, -1, axis=0)[:, None, :]
-    lower = lower * fs[:, :, None] * jnp.roll(fs, 1, axis=0)[:, None, :]
-    return f, (grad, (diag, lower, upper))
+    # in y = x / scale: rows and columns weighted by the scale of the free unknowns
+    weight = (~mask).astype(y.dtype) * scale
+    grad = weight * _key_gradient(rs2 * gz, y.shape) + pin
+    return f, (grad, _key_hessian(rs2 * hess, weight, mask))
+
+
+def _key_gradient(gz: Array, shape: tuple[int, int]) -> Array:
+    """Per-segment gradients in the 18 unknowns `(n-1, 18)` summed per key `(n, BLOCK)`."""
+    out = jnp.zeros(shape, gz.dtype).at[:-1].add(gz[:, _Z_LEFT])
+    return out.at[1:, :6].add(gz[:, _Z_RIGHT])
+
+
+def _key_hessian(hess: Array, weight: Array, mask: Array) -> tuple[Array, Array, Array]:
+    """Per-segment Hessians `(n-1, 18, 18)` as key blocks `(diag, lower, upper)`, `(n, b, b)`.
+
+    `W H W + diag(mask)` with `W = diag(weight)`: `weight` is zero at the pinned
+    (masked) unknowns, which are decoupled with unit curvature.
+    """
+    n, b = weight.shape
+    dtype = hess.dtype
+    hll = hess[:, _Z_LEFT, _Z_LEFT]
+    hlr = jnp.zeros((n - 1, b, b), dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
+    hrr = jnp.zeros((n - 1, b, b), dtype).at[:, :6, :6].set(hess[:, _Z_RIGHT, _Z_RIGHT])
+    diag = jnp.zeros((n, b, b), dtype).at[:-1].add(hll).at[1:].add(hrr)
+    upper = jnp.zeros((n, b, b), dtype).at[:-1].set(hlr)
+    lower = jnp.zeros((n, b, b), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    w = weight[:, :, None]
+    diag = diag * w * weight[:, None, :] + jax.vmap(jnp.diag)(mask.astype(dtype))
+    upper = upper * w * jnp.roll(weight, -1, axis=0)[:, None, :]
+    lower = lower * w * jnp.roll(weight, 1, axis=0)[:, None, :]
+    return diag, lower, upper
 
 
 def _objective(y, problem: _Problem):
@@ -686,25 +694,10 @@ def _implicit_jvp(primals, tangents):
     dxe = jnp.where(mask, dfixed, 0.0)
     dz = _segment_inputs(dxe, ddeltas, dh)
     dgz = jnp.einsum("sij,sj->si", hess, dz)  # d(grad_z E_s) at fixed x
-    n, b = x.shape
-
-    def scatter(gz):  # per-segment z-gradients -> per-key x-gradients (n, b)
-        out = jnp.zeros((n, b), x.dtype).at[:-1].add(gz[:, _Z_LEFT])
-        return out.at[1:, :6].add(gz[:, _Z_RIGHT])
-
-    dg = free * scatter(dgz) - dxe
+    dg = free * _key_gradient(dgz, x.shape) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
-    hll = hess[:, _Z_LEFT, _Z_LEFT]
-    hlr = jnp.zeros((n - 1, b, b), x.dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
-    hrr = jnp.zeros((n - 1, b, b), x.dtype).at[:, :6, :6].set(hess[:, _Z_RIGHT, _Z_RIGHT])
-    diag = jnp.zeros((n, b, b), x.dtype).at[:-1].add(hll).at[1:].add(hrr)
-    upper = jnp.zeros((n, b, b), x.dtype).at[:-1].set(hlr)
-    lower = jnp.zeros((n, b, b), x.dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
-    outer = free[:, :, None] * free[:, None, :]
-    diag = diag * outer + jax.vmap(jnp.diag)(mask.astype(x.dtype))
-    upper = upper * free[:, :, None] * jnp.roll(free, -1, axis=0)[:, None, :]
-    lower = lower * free[:, :, None] * jnp.roll(free, 1, axis=0)[:, None, :]
-    dx = -block_thomas(diag, lower, upper, dg)
+    unknowns = slice(0, _Z_RIGHT.stop)
+    dx = -block_thomas(*_key_hessian(hess[:, unknowns, unknowns], free, mask), dg)
     return x, dx
 
 
