@@ -389,12 +389,9 @@ def markdown(results) -> str:
     )
     if "sampling" in results:
         lines.append("\nSampling 10^5 times on a 100-key curve, float64 (SciPy `RotationSpline`):")
-        lines.append("\n| curve | quatjax (ms) | SciPy (ms) | speed-up |")
-        lines.append("| --- | ---: | ---: | ---: |")
-        for r in results["sampling"]:
-            lines.append(
-                f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |"
-            )
+        import splines  # benchmarks/splines.py, next to this file
+
+        lines.append("\n" + splines.sampling_table(results["sampling"]))
         lines.append("\nMinimal-acceleration fit, 60-degree steps (SciPy: `RotationSpline`):\n")
         lines.append(
             "| keys | quatjax (ms) | compile (s) | SciPy (ms) | quatjax / SciPy |\n"

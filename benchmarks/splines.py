@@ -69,37 +69,48 @@ def scipy_energy(spline, times, samples=100001) -> float:
 
 
 def bench_sampling(repeat: int):
-    """Each curve and SciPy's `RotationSpline.__call__` timed in alternating blocks of
-    three calls, keeping the last two of each block: both run warm (a quatjax call
-    straight after a SciPy call, whose temporaries evict the caches, measured 2-3x
-    slower than in steady state), and load drifting during the run hits both."""
+    """Each curve and SciPy's `RotationSpline.__call__`, timed in alternating blocks of
+    five calls, so that load drifting during the run hits both.
+
+    Two regimes are reported for both libraries: "steady", the median of the last three
+    calls of each block (repeated sampling, as `timeit` measures it), and "cold", the
+    first call of each block, straight after the other library's block (whose
+    temporaries evicted the caches; a quatjax call then measured 1.5-2x its steady
+    time, and the second call still ~1.3x)."""
     times, keys = walk(100, 60, seed=0)
     t = np.sort(np.random.default_rng(1).uniform(times[0], times[-1], 100_000))
     sp = RotationSpline(times, Rotation.from_quat(keys, scalar_first=True))
     tj = jnp.asarray(t)
 
-    def warm_block(fn, out):
-        for k in range(3):
+    def block(fn, steady, cold):
+        for k in range(5):
             t0 = time.perf_counter()
             fn()
-            if k:
-                out.append(time.perf_counter() - t0)
+            dt = time.perf_counter() - t0
+            if k == 0:
+                cold.append(dt)
+            elif k >= 2:
+                steady.append(dt)
 
     rows = []
     for name, build in {**CURVES, "B-spline": qs.bspline}.items():
         curve = build(jnp.asarray(times), jnp.asarray(keys))
         sample = eqx.filter_jit(lambda c, t: c(t))
-        ours, theirs = [], []
+        jax.block_until_ready(sample(curve, tj))  # compile outside the timed blocks
+        ours, theirs, ours_cold, theirs_cold = [], [], [], []
         for _ in range(max(repeat // 2, 3)):
-            warm_block(lambda: sp(t), theirs)
-            warm_block(lambda c=curve: jax.block_until_ready(sample(c, tj)), ours)
-        t_ours, t_theirs = statistics.median(ours), statistics.median(theirs)
+            block(lambda: sp(t), theirs, theirs_cold)
+            block(lambda c=curve: jax.block_until_ready(sample(c, tj)), ours, ours_cold)
+        med = statistics.median
         rows.append(
             {
                 "curve": name,
-                "ms": t_ours * 1e3,
-                "scipy_ms": t_theirs * 1e3,
-                "speedup": t_theirs / t_ours,
+                "ms": med(ours) * 1e3,
+                "scipy_ms": med(theirs) * 1e3,
+                "speedup": med(theirs) / med(ours),
+                "cold_ms": med(ours_cold) * 1e3,
+                "scipy_cold_ms": med(theirs_cold) * 1e3,
+                "cold_speedup": med(theirs_cold) / med(ours_cold),
             }
         )
     return rows
@@ -245,14 +256,31 @@ def figure(path: str):
     plt.close(fig)
 
 
+def sampling_table(rows) -> str:
+    """Markdown table of `bench_sampling` rows: steady and cold regimes."""
+    lines = [
+        "| curve | quatjax (ms) | SciPy (ms) | speed-up | cold: quatjax (ms) | SciPy (ms) "
+        "| speed-up |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        cold = (
+            f" {r['cold_ms']:.2f} | {r['scipy_cold_ms']:.2f} | {r['cold_speedup']:.1f}x |"
+            if "cold_ms" in r
+            else " | | |"
+        )
+        lines.append(
+            f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |" + cold
+        )
+    return "\n".join(lines)
+
+
 def markdown(results) -> str:
     out = []
     out.append(
         "Sampling 10^5 times on a 100-key curve (jitted; SciPy `RotationSpline.__call__`):\n"
     )
-    out.append("| curve | quatjax (ms) | SciPy (ms) | speed-up |\n| --- | ---: | ---: | ---: |")
-    for r in results["sampling"]:
-        out.append(f"| {r['curve']} | {r['ms']:.2f} | {r['scipy_ms']:.2f} | {r['speedup']:.1f}x |")
+    out.append(sampling_table(results["sampling"]))
     out.append("\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`):\n")
     out.append(
         "| keys | quatjax fit (ms) | solver steps | compile (s) | SciPy (ms) | quatjax / SciPy |\n"

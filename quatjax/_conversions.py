@@ -11,6 +11,7 @@ from jaxtyping import Array, ArrayLike
 
 from ._algebra import _mul, _norm2, _split
 from ._base import Matrix, Quaternion, Vector, check_last, check_matrix, safe_sqrt
+from ._elementary import atan2_nonneg, sincos
 
 
 def to_matrix(q: ArrayLike) -> Matrix:
@@ -182,7 +183,7 @@ def _parse_seq(seq) -> tuple[tuple[int, int, int], bool]:
 
 def _elementary(axis: int, a: Array) -> Array:
     half = 0.5 * a
-    c, s = jnp.cos(half), jnp.sin(half)
+    s, c = sincos(half)
     zero = jnp.zeros_like(a)
     comps = [c, zero, zero, zero]
     comps[axis + 1] = s
@@ -235,7 +236,7 @@ def to_euler(q: ArrayLike, seq: str, degrees: bool = False) -> Vector:
         a, b, c, d = w - v[j], v[i] + v[k] * sign, v[j] + w, v[k] * sign - v[i]
 
     eps = 1e-7 if q.dtype == jnp.float64 else 1e-6
-    middle = 2.0 * jnp.arctan2(safe_sqrt(c * c + d * d), safe_sqrt(a * a + b * b))
+    middle = 2.0 * atan2_nonneg(safe_sqrt(c * c + d * d), safe_sqrt(a * a + b * b))
     case1 = jnp.abs(middle) <= eps
     case2 = jnp.abs(middle - math.pi) <= eps
     regular = ~(case1 | case2)

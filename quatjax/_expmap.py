@@ -18,6 +18,7 @@ from jaxtyping import Array, ArrayLike
 
 from ._algebra import _conj, _mul, _norm2, _pair, _split
 from ._base import Quaternion, Scalar, Vector, check_last, safe_sqrt, series_threshold
+from ._elementary import atan2_nonneg, sincos
 
 
 def _sinc_cos(m2: Array) -> tuple[Array, Array]:
@@ -28,8 +29,9 @@ def _sinc_cos(m2: Array) -> tuple[Array, Array]:
     # sin(m)/m = 1 - m^2/6 + m^4/120 - m^6/5040; cos m = 1 - m^2/2 + m^4/24 - m^6/720
     sinc_s = 1.0 - m2 / 6.0 * (1.0 - m2 / 20.0 * (1.0 - m2 / 42.0))
     cos_s = 1.0 - m2 / 2.0 * (1.0 - m2 / 12.0 * (1.0 - m2 / 30.0))
-    sinc = jnp.where(small, sinc_s, jnp.sin(m) / m)
-    cos = jnp.where(small, cos_s, jnp.cos(m))
+    sin_m, cos_m = sincos(m)
+    sinc = jnp.where(small, sinc_s, sin_m / m)
+    cos = jnp.where(small, cos_s, cos_m)
     return sinc, cos
 
 
@@ -56,7 +58,7 @@ def _atan_ratio(m2: Array, w: Array) -> Array:
     w_safe = jnp.where(small, w, 1.0)
     series = (1.0 - r2 * (1.0 / 3.0 - r2 * (1.0 / 5.0 - r2 / 7.0))) / w_safe
     m_safe = jnp.sqrt(jnp.where(small | (m2 == 0), 1.0, m2))
-    closed = jnp.arctan2(m_safe, jnp.where(small, 1.0, w)) / m_safe
+    closed = atan2_nonneg(m_safe, jnp.where(small, 1.0, w)) / m_safe
     return jnp.where(small, series, closed)
 
 
@@ -157,7 +159,7 @@ def angle(q: ArrayLike) -> Scalar:
     identity and its gradient there is exactly zero.
     """
     q = check_last(q, 4, "q")
-    return 2.0 * jnp.arctan2(safe_sqrt(_norm2(q[..., 1:])), jnp.abs(q[..., 0]))
+    return 2.0 * atan2_nonneg(safe_sqrt(_norm2(q[..., 1:])), jnp.abs(q[..., 0]))
 
 
 def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
@@ -168,7 +170,7 @@ def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
     """
     p, q = _pair(p, q)
     r = _mul(_conj(p), q)
-    return 2.0 * jnp.arctan2(safe_sqrt(_norm2(r[..., 1:])), jnp.abs(r[..., 0]))
+    return 2.0 * atan2_nonneg(safe_sqrt(_norm2(r[..., 1:])), jnp.abs(r[..., 0]))
 
 
 def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
@@ -181,7 +183,7 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     angle = jnp.asarray(angle, dtype=axis.dtype)
     n = axis / safe_sqrt(_norm2(axis))[..., None]
     half = 0.5 * angle
-    cos, sin = jnp.cos(half), jnp.sin(half)
+    sin, cos = sincos(half)
     cos, sin = jnp.broadcast_arrays(cos, sin)
     return jnp.concatenate([cos[..., None], sin[..., None] * n], axis=-1)
 
@@ -199,4 +201,4 @@ def to_axis_angle(q: ArrayLike) -> tuple[Vector, Scalar]:
     axis = v / jnp.where(zero, 1.0, m)[..., None]
     ex = jnp.asarray([1.0, 0.0, 0.0], dtype=q.dtype)
     axis = jnp.where(zero[..., None], ex, axis)
-    return axis, 2.0 * jnp.arctan2(m, q[..., 0])
+    return axis, 2.0 * atan2_nonneg(m, q[..., 0])

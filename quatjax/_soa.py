@@ -12,7 +12,7 @@ elements: 21-31x a jitted `a + b` against 31-46x.
 
 XLA still duplicates a fused product into each of its four consumers, so a
 chain of three or more dependent products can grow about 4x per product
-(`splines._bspline` breaks its chain with a `fori_loop` for that reason).
+(`splines._bspline` keeps each product of its chain in memory, `materialize`).
 For a single op the final `stack` costs more than it saves: `to_matrix`,
 `log`, `to_rotvec` and `from_rotvec` measured 1.3-1.7x slower this way.
 
@@ -86,14 +86,15 @@ def materialize(x: Array) -> Array:
     """`x`, unchanged, but computed once: XLA's CPU fusion keeps a division's result
     in memory rather than recomputing it inside each consumer.
 
-    `exp_pure`'s cosine feeds all four components of the product that follows,
-    and XLA recomputed it in each (21 cosines for the 6 exponentials of a
-    Catmull-Rom sample, counted in the optimised HLO). Dividing by `1 + 0 x`
-    (exactly 1 for finite `x`; XLA does not fold `0 x`) leaves 6: 10^5 samples of
-    a 100-key curve, float64, 2-core CPU: Catmull-Rom 25 -> 19.5 ms, squad
-    13 -> 11 ms, B-spline 16 -> 13 ms. `jax.lax.optimization_barrier`, a
-    two-element reduction and a one-trip `while_loop` left the count at 21;
-    anchoring the level outputs as well measured no further gain.
+    Dividing by `1 + 0 x` (exactly 1 for finite `x`; XLA does not fold `0 x`) marks
+    the value as expensive, so fusion stops there. `jax.lax.optimization_barrier`,
+    a two-element reduction and a one-trip `while_loop` did not. Used on the
+    running product of the B-spline (10^5 samples: 62 ms without it, 6.4-7 with).
+    It had also kept `exp_pure`'s cosine, when that was XLA's `cos`, from being
+    recomputed in each of the four components it feeds (Catmull-Rom 25 -> 19.5 ms);
+    with `_elementary.sincos` (plain arithmetic) recomputing is cheaper than the
+    pass through memory (10^5 samples, 100 keys: squad 6.7 -> 5.8 ms, Catmull-Rom
+    12.1 -> 11.0, B-spline 8.2 -> 7.4, back to back).
     """
     return x / (1.0 + 0.0 * x)
 
@@ -105,9 +106,15 @@ def _materialize_jvp(primals, tangents):
 
 def exp_pure(v: V) -> Q:
     """`exp((0, v)) = (cos|v|, v sin|v| / |v|)`."""
+    # Rejected: `sin(x)/x` and `cos x` as Taylor polynomials in `x^2` (exact to 7e-16
+    # on |x| <= pi, the curves' range, with no square root or division for XLA's
+    # fusion to keep apart): squad, B-spline and Catmull-Rom measured the same
+    # (10^5 samples, alternating runs), and the domain limit was not worth it. In
+    # `geodesic`'s final exponential the polynomial was 1.8x slower (squad 5.3 ->
+    # 9.4 ms): XLA copied it into each consumer.
     x, y, z = v
     sinc, cos = _sinc_cos(dot(v, v))
-    return materialize(cos), x * sinc, y * sinc, z * sinc
+    return cos, x * sinc, y * sinc, z * sinc
 
 
 def log_unit(q: Q) -> V:
@@ -125,5 +132,19 @@ def advance(p: Array, step: Array, u: Array) -> Q:
 
 
 def geodesic(a: Q, b: Q, u: Array) -> Q:
-    """`a (a* b)^u`, following the signs as given (no shorter-arc flip)."""
-    return mul(a, exp_pure(scale(log_unit(conj_mul(a, b)), u)))
+    """`a (a* b)^u`, following the signs as given (no shorter-arc flip).
+
+    Written as `cos(u W) a + sin(u W) / sin(W) (b - c a)` with `c = a . b = cos W`
+    and `|b - c a| = sin W` (Shoemake's slerp with the Gram-Schmidt direction), the
+    same curve without the two Hamilton products of the exp/log form. The ratio is
+    `u sinc(u W) k` with `k = W / sin W = atan2(sin W, c) / sin W`, all smooth at
+    `W = 0` (series). At `b = -a` exactly the direction is undefined and the curve
+    stays at `a`.
+    """
+    c = dot(a, b)
+    d = tuple(y - c * x for x, y in zip(a, b, strict=True))
+    s2 = dot(d, d)
+    k = _atan_ratio(s2, c)
+    sinc, cos = _sinc_cos(u * u * (s2 * k * k))
+    w = u * sinc * k
+    return tuple(cos * x + w * y for x, y in zip(a, d, strict=True))

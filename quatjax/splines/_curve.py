@@ -47,10 +47,7 @@ class AbstractCurve(eqx.Module):
         # `where`, not `clip`: at exactly an end the derivative must come from inside
         # (jnp.clip's derivative is 1/2 at its bounds).
         tc = jnp.where(t < t0, t0, jnp.where(t > t1, t1, t))
-        # method="scan_unrolled": 1.1 ms for 10^5 samples on 100 keys, "scan" 2.2 ms,
-        # "compare_all" 12 ms, "sort" 23 ms (measured, float64, 2-core CPU).
-        i = jnp.searchsorted(times, tc, side="right", method="scan_unrolled")
-        i = jnp.clip(i - 1, 0, times.shape[0] - 2)
+        i = _find_segment(times, tc)
         u = (tc - times[i]) / (times[i + 1] - times[i])
         return i, u
 
@@ -88,6 +85,44 @@ class AbstractCurve(eqx.Module):
         else:
             a = _mul(_conj(dq), dq) + _mul(_conj(q), ddq)
         return 2.0 * a[..., 1:]
+
+
+_CELLS_PER_SEGMENT = 4
+_STEPS = 3
+
+
+def _find_segment(times: Array, t: Array) -> Array:
+    """Index `i` with `times[i] <= t < times[i+1]` (the last segment for `t = times[-1]`),
+    for `t` already clamped to `[times[0], times[-1]]`.
+
+    A bucket search: `[times[0], times[-1]]` is cut into `4 (n - 1)` equal cells and a
+    table (built here, `searchsorted` of the cell edges, O(n)) holds for each cell the
+    segment one before the one holding its left edge; a sample then starts there and
+    steps right at most three times. The result is checked (`times[i] <= t <
+    times[i+1]`) and, if any sample fails (knots clustered more than three to a
+    cell), all are located by binary search instead, so the answer is always the
+    binary search's. For 10^5 samples on 100 keys, float64, 2-core CPU: 0.3-0.4 ms
+    against 0.75-0.9 ms for `searchsorted(method="scan_unrolled")` (the fastest of
+    its methods: "scan" 2.2 ms, "compare_all" 12, "sort" 23). Under `vmap` over
+    curves the `cond` becomes a `select` and both searches run.
+    """
+    last = times.shape[0] - 2
+    cells = _CELLS_PER_SEGMENT * (last + 1)
+    t0, span = times[0], times[-1] - times[0]
+    edges = t0 + span * (jnp.arange(cells, dtype=times.dtype) / cells)
+    start = jnp.searchsorted(times, edges, side="right", method="scan_unrolled") - 2
+    start = jnp.clip(start, 0, last).astype(jnp.int32)
+    cell = jnp.clip(jnp.floor((t - t0) * (cells / span)), 0, cells - 1).astype(jnp.int32)
+    i = start[cell]
+    for _ in range(_STEPS):
+        i = jnp.minimum(i + (t >= times[i + 1]).astype(jnp.int32), last)
+    found = (times[i] <= t) & ((t < times[i + 1]) | (i == last))
+
+    def binary(_):
+        j = jnp.searchsorted(times, t, side="right", method="scan_unrolled")
+        return jnp.clip(j - 1, 0, last).astype(jnp.int32)
+
+    return jax.lax.cond(jnp.all(found), lambda _: i, binary, None)
 
 
 def compiled(constructor):
