@@ -4,11 +4,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation as R
 from scipy.spatial.transform import RotationSpline
 
 import quatjax as qj
 from quatjax import splines as qs
+from quatjax.splines import _minimal as m
 
 from .test_splines import walk
 
@@ -23,6 +25,30 @@ def z_keys(angles):
 def test_coaxial_natural_is_the_scalar_cubic_spline():
     c = qs.fit_minimal_acceleration(Z_TIMES, z_keys(Z_ANGLES))
     np.testing.assert_allclose(qs.energy(c), 62 / 5, rtol=1e-10)
+
+
+@pytest.mark.parametrize("clamped", [False, True])
+def test_coaxial_warm_start_is_the_optimum(clamped):
+    """Keys about one axis: the flat cubic-spline start is already the Riemannian
+    cubic, so the solver stops after evaluating it (the Newton step from there is 0)."""
+    ends = dict(start_velocity=np.array([0.0, 0, 1.0]), end_velocity=np.array([0.0, 0, 1.5]))
+    c = qs.fit_minimal_acceleration(Z_TIMES, z_keys(Z_ANGLES), **(ends if clamped else {}))
+    assert int(c.stats["num_steps"]) == 1
+    np.testing.assert_allclose(qs.energy(c), 223 / 15 if clamped else 62 / 5, rtol=1e-12)
+    # the start itself: slopes of the scalar spline through the angles at the keys
+    keys = qs._curve.unflip(jnp.asarray(z_keys(Z_ANGLES)))
+    n = len(Z_TIMES)
+    mask = np.zeros((n, m.BLOCK), bool)
+    mask[[0, -1], slice(0, 3) if clamped else slice(3, 6)] = True
+    mask[-1, 6:] = True
+    fixed = np.zeros((n, m.BLOCK))
+    if clamped:
+        fixed[0, 0:3], fixed[-1, 0:3] = ends["start_velocity"], ends["end_velocity"]
+    y0 = m._flat_start(jnp.asarray(Z_TIMES), keys, jnp.asarray(mask), jnp.asarray(fixed))
+    spline = CubicSpline(Z_TIMES, Z_ANGLES, bc_type=((1, 1.0), (1, 1.5)) if clamped else "natural")
+    np.testing.assert_allclose(y0[:, 2], spline(Z_TIMES, 1), atol=1e-13)
+    np.testing.assert_allclose(y0[:, 5], spline(Z_TIMES, 2), atol=1e-12)
+    np.testing.assert_allclose(y0[:, [0, 1, 3, 4]], 0.0, atol=1e-14)
 
 
 def test_coaxial_clamped():

@@ -8,6 +8,7 @@ import pytest
 
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
+from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import block_matvec
 from quatjax.splines._so3 import coefficient_derivatives, coefficients
 
@@ -67,7 +68,7 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     keys = qs._curve.unflip(jnp.asarray(keys))
     rng = np.random.default_rng(1)
     x = rng.normal(size=(N_KEYS, m.BLOCK))  # anywhere: curvature matters away from the optimum
-    x[:, 0:3] += np.asarray(2.0 * m._key_tangents(jnp.asarray(times), keys))
+    x[:, 0:3] += np.asarray(2.0 * _key_tangents(jnp.asarray(times), keys))
     deltas = 2.0 * m._rel_log(keys[:-1], keys[1:])
     z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))
     res, grad, hess = _segment_newton(z)
@@ -105,8 +106,8 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     c = qs.fit_minimal_acceleration(times, keys)
     assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
     steps = int(c.stats["num_steps"])
-    # measured: 5 steps at 10-60 degrees, 12-29 at 175 (Gauss-Newton: 7-11 and 116-256)
-    assert steps <= (7 if step == 60 else 40), steps
+    # measured: 4 steps at 10-60 degrees, 7-17 at 175 (Gauss-Newton: 7-11 and 116-256)
+    assert steps <= (5 if step == 60 else 25), steps
     lm = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12, linear_solver=qs.BlockTridiagonalNormal())
     ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=2000)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)

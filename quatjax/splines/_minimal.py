@@ -37,8 +37,9 @@ Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
 minimiser), damped Newton steps on the exact Hessian (`_segment_newton`: the
 Gauss-Newton part plus the curvature of the acceleration in closed form,
 `_node_alpha_hessian`), each an O(n) block Thomas solve, in a trust region,
-started from Catmull-Rom tangents and working on unknowns scaled to the key
-intervals (`_Problem.scale`). Any optimistix least-squares solver, minimiser or
+started from the flat cubic spline of the key steps (`_flat_start`, exact for
+keys about one axis) and working on unknowns scaled to the key intervals
+(`_Problem.scale`). Any optimistix least-squares solver, minimiser or
 root finder (or a jaxopt solver) can be passed instead. Gradients with respect
 to keys, times and end velocities come from the implicit function theorem
 (`_implicit`: the Hessian assembled from per-segment Hessians, solved by block
@@ -58,13 +59,13 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from .._algebra import _mul, _norm2
+from .._algebra import _conj, _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
-from ._classic import _key_tangents, _rel_log
+from ._classic import _rel_log
 from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
 from ._newton import BlockNewton
 from ._so3 import body_rates, coefficient_derivatives, coefficients, right_jacobian_solve
@@ -814,6 +815,9 @@ def default_solver(dtype) -> BlockNewton:
     #   7-11 at 10-60 degrees, 116-175 at 175, where Gauss-Newton converges
     #   linearly (rate ~0.7: the curvature term it drops is large).
     # - BlockNewton: 127, 5 at 10-60 degrees, 12-29 at 175; J equal to 13 digits.
+    # - BlockNewton from `_flat_start` (the numbers above started from Catmull-Rom
+    #   tangents) and stopping on the Newton step: 82, 4 at 10-60 degrees, 7-17 at
+    #   175; J equal to 13 digits.
     # A Newton step costs ~1.8x a Gauss-Newton one (the Hessian's second-order part,
     # `_node_alpha_hessian`); fits of 1000 keys at 60 degrees 343 ms (LM, 11 steps)
     # against ~290 ms (5 steps), a vmapped 1000 x 20 keys 7.3 s against 6.4 s.
@@ -896,10 +900,7 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     fixed = jnp.where(mask, fixed, 0.0)
     problem = _Problem(times, keys, mask, fixed)
 
-    # Warm start: Catmull-Rom tangents (C1) and zero accelerations and bubbles.
-    y0 = jnp.zeros((n, BLOCK), dtype)
-    y0 = y0.at[:, 0:3].set(2.0 * _key_tangents(times, keys))
-    y0 = problem.effective(y0)
+    y0 = problem.effective(_flat_start(times, keys, mask, fixed))
 
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
@@ -916,6 +917,62 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
         result,
         stats,
     )
+
+
+def _flat_start(times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
+    """Warm start: the C2 cubic spline of the key steps, each key in its own frame.
+
+    With `d_i = Log(q_i^-1 q_i+1)` (rad, the same vector in the frames of keys `i`
+    and `i+1`) and `R_i` its rotation (frame `i+1` to frame `i`), the cubic on each
+    segment with end slopes `m_i`, `R_i m_i+1` is C2 at key `i` when
+
+        R_i-1^T m_i-1 / h_i-1 + 2 (1/h_i-1 + 1/h_i) m_i + R_i m_i+1 / h_i
+            = 3 (d_i-1 / h_i-1^2 + d_i / h_i^2),
+
+    the scalar spline's slope equations with the neighbours' slopes carried into
+    key `i`'s frame (natural ends drop the missing side; a clamped end reads
+    `m = omega`). A block-tridiagonal 3 x 3 solve, O(n). `omega_i = m_i` and
+    `alpha_i` is the cubic's second derivative at the key; bubbles start at zero.
+    For keys about one axis this is the optimum itself; in general it is the
+    flat (small-step) approximation of the Riemannian cubic.
+    """
+    # Measured (12 walks of 10, 100, 1000 keys at 10, 60, 150, 175 degree steps,
+    # tolerance 1e-8, BlockNewton): 94 steps in all against 127 from the previous
+    # start (Catmull-Rom tangents, zero accelerations): the same 5 at 10-60 degrees,
+    # 6/7/13 against 7/13/17 at 150 and 7/13/18 against 12/19/29 at 175; J equal to
+    # 13 digits.
+    n, dtype = keys.shape[0], keys.dtype
+    h = jnp.diff(times)
+    d = 2.0 * _rel_log(keys[:-1], keys[1:])  # (n-1, 3)
+    rot = to_matrix(_mul(_conj(keys[:-1]), keys[1:]))  # frame i+1 -> frame i
+    zero1 = jnp.zeros((1,), dtype)
+    a = jnp.concatenate([zero1, 1.0 / h])  # 1/h_i-1 (none at the first key)
+    b = jnp.concatenate([1.0 / h, zero1])  # 1/h_i (none at the last key)
+    eye = jnp.eye(3, dtype=dtype)
+    zero3 = jnp.zeros((1, 3, 3), dtype)
+    rot_t = jnp.swapaxes(rot, -1, -2)
+    diag = 2.0 * (a + b)[:, None, None] * eye
+    lower = a[:, None, None] * jnp.concatenate([zero3, rot_t], axis=0)
+    upper = b[:, None, None] * jnp.concatenate([rot, zero3], axis=0)
+    zero = jnp.zeros((1, 3), dtype)
+    rhs = 3.0 * (
+        a[:, None] ** 2 * jnp.concatenate([zero, d], axis=0)
+        + b[:, None] ** 2 * jnp.concatenate([d, zero], axis=0)
+    )
+    # a clamped end: the row becomes m = omega
+    clamped = mask[:, 0]
+    diag = jnp.where(clamped[:, None, None], eye, diag)
+    lower = jnp.where(clamped[:, None, None], 0.0, lower)
+    upper = jnp.where(clamped[:, None, None], 0.0, upper)
+    rhs = jnp.where(clamped[:, None], fixed[:, 0:3], rhs)
+    m = block_thomas(diag, lower, upper, rhs)
+    ahead = jnp.einsum("nij,nj->ni", rot, m[1:])  # m_i+1 in frame i
+    alpha_right = (6.0 * d / h[:, None] - 4.0 * m[:-1] - 2.0 * ahead) / h[:, None]
+    behind = jnp.einsum("ij,i->j", rot[-1], m[-2])  # R^T m_n-2, in frame n-1
+    alpha_last = (-6.0 * d[-1] / h[-1] + 2.0 * behind + 4.0 * m[-1]) / h[-1]
+    alpha = jnp.concatenate([alpha_right, alpha_last[None]], axis=0)
+    y0 = jnp.zeros((n, BLOCK), dtype)
+    return y0.at[:, 0:3].set(m).at[:, 3:6].set(alpha)
 
 
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):

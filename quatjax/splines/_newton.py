@@ -52,7 +52,11 @@ class BlockNewton(optx.AbstractMinimiser):
     **Arguments:**
 
     - `rtol`, `atol`: stop when an accepted step and the change of `f` are both
-      below `atol + rtol * |.|` (optimistix's Cauchy criterion, max norm).
+      below `atol + rtol * |.|` (optimistix's Cauchy criterion, max norm), or when
+      the next Newton step and the change it predicts are (the Newton decrement
+      test; undamped steps only), which saves the evaluation that would confirm
+      it: 4 evaluations instead of 5 on the spline energy at 10-60 degree steps.
+      The solution returned then includes that last step.
     - `initial_damping`: `lambda` of the first step.
     - `decrease`, `increase`: `lambda` is divided by `decrease` after a step that
       the quadratic model predicted well (actual over predicted change > 0.99)
@@ -121,13 +125,25 @@ class BlockNewton(optx.AbstractMinimiser):
         f_new = pick(f_eval, state.f)
         grad_new = pick(grad_eval, state.grad)
         hessian_new = pick(hessian_eval, state.hessian)
-        small_step = self.norm(jnp.abs(diff) / (self.atol + self.rtol * jnp.abs(y_new))) < 1
-        small_change = jnp.abs(actual) < self.atol + self.rtol * jnp.abs(f_new)
-        terminate = accept & ~state.first_step & small_step & small_change
+
+        def small(dy, fy):
+            size = self.norm(jnp.abs(dy) / (self.atol + self.rtol * jnp.abs(y_new))) < 1
+            return size & (jnp.abs(fy) < self.atol + self.rtol * jnp.abs(f_new))
 
         diag, lower, upper = hessian_new
         eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
         step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
+        # Converged when the step just taken was small, or when the Newton step from
+        # here is (the Newton decrement test, Boyd & Vandenberghe 9.5.1): undamped
+        # enough to be Newton's, and its predicted change below tolerance. The second
+        # test ends the solve one evaluation earlier; `postprocess` then returns
+        # `y + step`, which is closer still (Newton converges quadratically).
+        predicted_next = jnp.sum(grad_new * step) + 0.5 * jnp.sum(
+            step * block_matvec(hessian_new, step)
+        )
+        newton = accept & (damping <= self.initial_damping) & jnp.all(jnp.isfinite(step))
+        terminate = accept & ~state.first_step & small(diff, actual)
+        terminate = terminate | (newton & small(step, predicted_next))
         new_state = _State(
             first_step=jnp.array(False),
             y_eval=y_new + step,
@@ -145,4 +161,7 @@ class BlockNewton(optx.AbstractMinimiser):
         return state.terminate, state.result
 
     def postprocess(self, fn, y, aux, args, options, state: _State, tags, result):
+        # After convergence `y_eval = y + step`, the (tiny) Newton step from the last
+        # accepted point; otherwise the last accepted point.
+        y = jnp.where(state.terminate & jnp.all(jnp.isfinite(state.y_eval)), state.y_eval, y)
         return y, aux, {"num_accepted_steps": state.num_accepted_steps}
