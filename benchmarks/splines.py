@@ -327,7 +327,7 @@ def main() -> None:
     results = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{jax.devices()[0].platform}",
-        "sampling": bench_sampling(repeat=7),
+        "sampling": bench_sampling(repeat=15),
         "fit": bench_fit(sizes, repeat=5),
         "batch": bench_batch(100 if args.quick else 1000, 20),
         "energy": bench_energy(),

@@ -48,6 +48,17 @@ def join(q: Q) -> Array:
     return jnp.stack(q, axis=-1)
 
 
+def take(table: Array, i: Array, offset: int = 0) -> tuple[Array, ...]:
+    """Rows `i + offset` of a small `(m, c)` table, as `c` arrays shaped like `i`.
+
+    One gather per column (`table[:, k][i]`), not a gather of rows then a split:
+    XLA fuses a 1-D gather into its consumers but kept each `(N, c)` row gather in
+    memory (10^5 samples of a 100-key B-spline: 6.4 -> 4.85 ms, temporaries
+    20 -> 15.6 MB, alternating runs).
+    """
+    return tuple(table[:, k][i + offset] for k in range(table.shape[-1]))
+
+
 def dot(a: tuple[Array, ...], b: tuple[Array, ...]) -> Array:
     """Sum of componentwise products (quaternions or vectors)."""
     out = a[0] * b[0]
@@ -126,9 +137,9 @@ def log_unit(q: Q) -> V:
     return jnp.where(neg_real, math.pi, x * coef), y * coef, z * coef
 
 
-def advance(p: Array, step: Array, u: Array) -> Q:
-    """`p exp(u step)` for a `(..., 4)` quaternion and a `(..., 3)` step (half-angle units)."""
-    return mul(split(p), exp_pure(scale(split3(step), u)))
+def advance(p: Q, step: V, u: Array) -> Q:
+    """`p exp(u step)` for a quaternion `p` and a step (half-angle units)."""
+    return mul(p, exp_pure(scale(step, u)))
 
 
 def geodesic(a: Q, b: Q, u: Array) -> Q:

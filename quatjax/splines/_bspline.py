@@ -48,12 +48,11 @@ class BSpline(AbstractCurve):
     basis: Float[Array, "n-1 3 4"]
 
     def _segment(self, i, u):
-        c = self.basis[i]  # (..., 3, 4)
-        q = _soa.split(self.padded[i])
+        q = _soa.take(self.padded, i)
         for k in range(3):
-            ck = c[..., k, :]
-            bc = ((ck[..., 3] * u + ck[..., 2]) * u + ck[..., 1]) * u + ck[..., 0]
-            q = _soa.mul(q, _soa.exp_pure(_soa.scale(_soa.split3(self.steps[i + k]), bc)))
+            c0, c1, c2, c3 = _soa.take(self.basis[:, k], i)
+            bc = ((c3 * u + c2) * u + c1) * u + c0
+            q = _soa.mul(q, _soa.exp_pure(_soa.scale(_soa.take(self.steps, i, k), bc)))
             # Keep the running product in memory: fused, XLA duplicates each factor's
             # four components into the four consumers of the next (4, 6 and 28 ms for
             # one, two and three factors before `exp_pure` kept its cosine; a
