@@ -3,15 +3,17 @@
 XLA's CPU code runs `jnp.sin`, `jnp.cos` and `jnp.arctan2` well below the speed of
 the arithmetic around them (10^5 float64 elements, 2-core CPU: a product 0.25 ms,
 `sin` 0.73, `cos` 0.71, both 1.1, `arctan2` 1.5), and every exponential and
-logarithm in quatjax needs them: a Catmull-Rom sample (six exponentials, three
-logarithms) spent ~13 of its 15 ms per 10^5 samples there. The functions here are
+logarithm in quatjax needs them: for a Catmull-Rom sample (six exponentials, three
+logarithms) they cost ~11 ms per 10^5 samples when timed alone, and replacing them
+took the whole evaluation from 15 to 12 ms (back to back). The functions here are
 the Cephes library's (S. L. Moshier, *Methods and Programs for Mathematical
 Functions*, 1989; `sin.c`, `sinf.c`, `atan.c`): a Cody-Waite reduction by
 multiples of pi/2 with pi/2 split in three parts, then the minimax polynomials on
-`[-pi/4, pi/4]`; for the arctangent a reduction to `[0, tan(pi/8)]` and a rational
-approximation. Both are elementwise arithmetic that XLA fuses into its callers:
-`sincos` 0.19-0.23 ms for the same 10^5 elements, within 1 ulp of `jnp.sin` /
-`jnp.cos` (measured maximum 2.2e-16 absolute on `[-300, 300]`).
+`[-pi/4, pi/4]`; for the arctangent the ratio of the smaller to the larger
+argument, reduced by `t -> (t - 1)/(t + 1)` above 0.66, and a rational approximation.
+Both are elementwise arithmetic that XLA fuses into its callers: `sincos` 0.19-0.23 ms
+for the same 10^5 elements, within 1 ulp of `jnp.sin` / `jnp.cos` (measured maximum
+2.2e-16 absolute on `[-300, 300]`).
 
 Domain: the reduction is exact (error below 1 ulp) for `|x| < 2^30` in float64 and
 `|x| < 8192` in float32 (Cephes's limits); beyond, the result is still in `[-1, 1]`
@@ -116,7 +118,7 @@ def atan2_nonneg(y: Array, x: Array) -> Array:
 
     The ratio of the smaller to the larger of `y`, `|x|` lies in `[0, 1]`; its
     arctangent `a` gives `a` (`y <= |x|`) or `pi/2 - a`, mirrored to `pi - .` for
-    `x < 0`. 0.6 ms per 10^5 float64 elements against 1.5 for `jnp.arctan2`.
+    `x < 0`. 0.3 ms per 10^5 float64 elements against 1.1-1.5 for `jnp.arctan2`.
     """
     ax = jnp.abs(x)
     lo, hi = jnp.minimum(y, ax), jnp.maximum(y, ax)

@@ -19,8 +19,9 @@ from .._base import as_float
 class AbstractCurve(eqx.Module):
     """A rotation curve `q(t)` on `[times[0], times[-1]]`, a PyTree.
 
-    Every curve is evaluated in O(1) per sample: the segment is found with
-    `searchsorted`, then a closed form is evaluated. Outside the time range
+    Every curve is evaluated in O(1) per sample: the segment is found by a bucket
+    search (`_find_segment`, checked, with binary search as the fallback), then a
+    closed form is evaluated. Outside the time range
     the curve is **clamped**: it holds the end orientation, with zero angular
     velocity and acceleration (the same for every curve).
 
