@@ -20,16 +20,21 @@ CURVES = {
 INTERPOLATING = ["slerp", "squad", "catmull_rom"]
 
 
+def _hamilton(p, q):
+    """NumPy Hamilton product of two quaternions (the walk's sequential chain)."""
+    pw, pv, qw, qv = p[0], p[1:], q[0], q[1:]
+    return np.concatenate([[pw * qw - pv @ qv], pw * qv + qw * pv + np.cross(pv, qv)])
+
+
 def walk(n, step_deg, seed=0, uniform=False):
     rng = np.random.default_rng(seed)
     axes = rng.normal(size=(n, 3))
     axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    steps = np.asarray(qj.from_rotvec(np.radians(step_deg) * axes[1:]))
     keys = np.zeros((n, 4))
     keys[0] = np.asarray(qj.random(jax.random.key(seed), (), jnp.float64))
-    for i in range(1, n):
-        keys[i] = np.asarray(
-            qj.multiply(keys[i - 1], qj.from_rotvec(np.radians(step_deg) * axes[i]))
-        )
+    for i in range(1, n):  # NumPy: eager quatjax calls cost ~5 ms each (47 s at 10^4 keys)
+        keys[i] = _hamilton(keys[i - 1], steps[i - 1])
     times = np.arange(n, dtype=float) if uniform else np.cumsum(rng.uniform(0.4, 1.6, n))
     return times, keys
 
