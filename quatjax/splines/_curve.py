@@ -100,8 +100,8 @@ def _find_segment(times: Array, t: Array) -> Array:
     table (built here, `searchsorted` of the cell edges, O(n)) holds for each cell the
     segment one before the one holding its left edge; a sample then starts there and
     steps right at most three times. The result is checked (`times[i] <= t <
-    times[i+1]`) and, if any sample fails (knots clustered more than three to a
-    cell), all are located by binary search instead, so the answer is always the
+    times[i+1]`) and, if any sample fails (more than two knots in its cell), all
+    are located by binary search instead, so the answer is always the
     binary search's. For 10^5 samples on 100 keys, float64, 2-core CPU: 0.3-0.4 ms
     against 0.75-0.9 ms for `searchsorted(method="scan_unrolled")` (the fastest of
     its methods: "scan" 2.2 ms, "compare_all" 12, "sort" 23). Under `vmap` over
