@@ -54,9 +54,10 @@ class BlockNewton(optx.AbstractMinimiser):
     - `rtol`, `atol`: stop when an accepted step and the change of `f` are both
       below `atol + rtol * |.|` (optimistix's Cauchy criterion, max norm), or when
       the next Newton step and the change it predicts are (the Newton decrement
-      test; undamped steps only), which saves the evaluation that would confirm
-      it: 4 evaluations instead of 5 on the spline energy at 10-60 degree steps.
-      The solution returned then includes that last step.
+      test, while the damping is at most `initial_damping`), which saves the
+      evaluation that would confirm it: 4 evaluations instead of 5 on the spline
+      energy at 10-60 degree steps. The solution returned then includes that last
+      step.
     - `initial_damping`: `lambda` of the first step.
     - `decrease`, `increase`: `lambda` is divided by `decrease` after a step that
       the quadratic model predicted well (actual over predicted change > 0.99)
