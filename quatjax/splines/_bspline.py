@@ -54,9 +54,10 @@ class BSpline(AbstractCurve):
             bc = ((c3 * u + c2) * u + c1) * u + c0
             q = _soa.mul(q, _soa.exp_pure(_soa.scale(_soa.take(self.steps, i, k), bc)))
             # Keep the running product in memory: fused, XLA duplicates each factor's
-            # four components into the four consumers of the next (4, 6 and 28 ms for
-            # one, two and three factors before `exp_pure` kept its cosine; a
-            # `fori_loop` over the factors measured 10.7 ms, this 9.8 ms; 10^5 samples).
+            # four components into the four consumers of the next (10^5 samples: 62 ms
+            # without this, 6.4 with it; earlier, with XLA's `cos`, 4, 6 and 28 ms for
+            # one, two and three factors; a `fori_loop` over the factors 10.7 ms
+            # against 9.8 for this). Keeping the last product too measured slower.
             q = tuple(map(_soa.materialize, q))
         return _soa.join(q)
 
