@@ -57,7 +57,7 @@ class BSpline(AbstractCurve):
             # four components into the four consumers of the next (10^5 samples: 62 ms
             # without this, 6.4 with it; earlier, with XLA's `cos`, 4, 6 and 28 ms for
             # one, two and three factors; a `fori_loop` over the factors 10.7 ms
-            # against 9.8 for this). Keeping the last product too measured slower.
+            # against 9.8 for this). Leaving the last product fused measured slower.
             q = tuple(map(_soa.materialize, q))
         return _soa.join(q)
 
