@@ -83,11 +83,6 @@ def mul(p: Q, q: Q) -> Q:
     )
 
 
-def conj_mul(p: Q, q: Q) -> Q:
-    """`p* q`."""
-    return mul(conj(p), q)
-
-
 def scale(v: V, s: Array) -> V:
     return v[0] * s, v[1] * s, v[2] * s
 

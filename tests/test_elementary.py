@@ -103,7 +103,7 @@ def test_geodesic_equals_the_exp_log_form_with_derivatives():
         return _soa.join(_soa.geodesic(_soa.split(jnp.asarray(a)), _soa.split(jnp.asarray(b)), u))
 
     def old(u):
-        ab = _soa.conj_mul(_soa.split(jnp.asarray(a)), _soa.split(jnp.asarray(b)))
+        ab = _soa.mul(_soa.conj(_soa.split(jnp.asarray(a))), _soa.split(jnp.asarray(b)))
         step = _soa.exp_pure(_soa.scale(_soa.log_unit(ab), u))
         return _soa.join(_soa.mul(_soa.split(jnp.asarray(a)), step))
 

@@ -59,7 +59,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from .._algebra import _conj, _mul, _norm2
+from .._algebra import _mul, _norm2
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
@@ -900,7 +900,7 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     fixed = jnp.where(mask, fixed, 0.0)
     problem = _Problem(times, keys, mask, fixed)
 
-    y0 = problem.effective(_flat_start(times, keys, mask, fixed))
+    y0 = problem.effective(_flat_start(problem))
 
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
@@ -919,7 +919,7 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     )
 
 
-def _flat_start(times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
+def _flat_start(problem: _Problem) -> Array:
     """Warm start: the C2 cubic spline of the key steps, each key in its own frame.
 
     With `d_i = Log(q_i^-1 q_i+1)` (rad, the same vector in the frames of keys `i`
@@ -941,10 +941,11 @@ def _flat_start(times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
     # start (Catmull-Rom tangents, zero accelerations): the same 5 at 10-60 degrees,
     # 6/7/13 against 7/13/17 at 150 and 7/13/18 against 12/19/29 at 175; J equal to
     # 13 digits.
-    n, dtype = keys.shape[0], keys.dtype
+    times, mask, fixed = problem.times, problem.mask, problem.fixed
+    n, dtype = problem.keys.shape[0], problem.keys.dtype
     h = jnp.diff(times)
-    d = 2.0 * _rel_log(keys[:-1], keys[1:])  # (n-1, 3)
-    rot = to_matrix(_mul(_conj(keys[:-1]), keys[1:]))  # frame i+1 -> frame i
+    d = problem.deltas  # (n-1, 3)
+    rot = to_matrix(_exp_rv(d))  # frame i+1 -> frame i
     zero1 = jnp.zeros((1,), dtype)
     a = jnp.concatenate([zero1, 1.0 / h])  # 1/h_i-1 (none at the first key)
     b = jnp.concatenate([1.0 / h, zero1])  # 1/h_i (none at the last key)

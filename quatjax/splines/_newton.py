@@ -34,6 +34,11 @@ def block_matvec(blocks: tuple[Array, Array, Array], v: Array) -> Array:
     return out.at[:-1].add(jnp.einsum("nij,nj->ni", upper[:-1], v[1:]))
 
 
+def _model_change(grad: Array, hessian: tuple[Array, Array, Array], d: Array) -> Array:
+    """The quadratic model's change of `f` along `d`: `g . d + d . H d / 2`."""
+    return jnp.sum(grad * d) + 0.5 * jnp.sum(d * block_matvec(hessian, d))
+
+
 class _State(eqx.Module):
     first_step: Bool[Array, ""]
     y_eval: Array
@@ -106,9 +111,7 @@ class BlockNewton(optx.AbstractMinimiser):
         del options, tags
         f_eval, (grad_eval, hessian_eval) = fn(state.y_eval, args)
         diff = state.y_eval - y
-        predicted = jnp.sum(state.grad * diff) + 0.5 * jnp.sum(
-            diff * block_matvec(state.hessian, diff)
-        )
+        predicted = _model_change(state.grad, state.hessian, diff)
         actual = f_eval - state.f
         noise = self.rounding * jnp.finfo(y.dtype).eps * jnp.abs(state.f)
         descends = predicted < 0
@@ -139,9 +142,7 @@ class BlockNewton(optx.AbstractMinimiser):
         # enough to be Newton's, and its predicted change below tolerance. The second
         # test ends the solve one evaluation earlier; `postprocess` then returns
         # `y + step`, which is closer still (Newton converges quadratically).
-        predicted_next = jnp.sum(grad_new * step) + 0.5 * jnp.sum(
-            step * block_matvec(hessian_new, step)
-        )
+        predicted_next = _model_change(grad_new, hessian_new, step)
         newton = accept & (damping <= self.initial_damping) & jnp.all(jnp.isfinite(step))
         terminate = accept & ~state.first_step & small(diff, actual)
         terminate = terminate | (newton & small(step, predicted_next))
