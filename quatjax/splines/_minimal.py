@@ -537,7 +537,7 @@ class _Problem(eqx.Module):
 
     @property
     def deltas(self) -> Array:
-        return 2.0 * _rel_log(self.keys[:-1], self.keys[1:])
+        return _key_deltas(self.keys)
 
     @property
     def scale(self) -> Array:
@@ -599,6 +599,11 @@ class _Problem(eqx.Module):
     def scaled_objective(self, y: Array) -> Array:
         res = self.scaled_residuals(y)
         return 0.5 * jnp.sum(res * res)
+
+
+def _key_deltas(keys: Array) -> Array:
+    """`Log(q_i^-1 q_i+1)` (rotation vectors, rad) of consecutive keys, `(n-1, 3)`."""
+    return 2.0 * _rel_log(keys[:-1], keys[1:])
 
 
 def _newton_system(y: Array, problem: _Problem):
@@ -685,10 +690,7 @@ def _implicit_jvp(primals, tangents):
     free = (~mask).astype(x.dtype)
     xe = jnp.where(mask, fixed, x)
 
-    def deltas_of(k):
-        return 2.0 * _rel_log(k[:-1], k[1:])
-
-    deltas, ddeltas = jax.jvp(deltas_of, (keys,), (dkeys,))
+    deltas, ddeltas = jax.jvp(_key_deltas, (keys,), (dkeys,))
     h, dh = jnp.diff(times), jnp.diff(dtimes)
     z = _segment_inputs(xe, deltas, h)
     hess = jax.vmap(jax.hessian(_segment_energy))(z)  # (n-1, 22, 22)
