@@ -15,16 +15,19 @@ from quatjax.splines._so3 import coefficient_derivatives, coefficients
 from .test_splines import walk
 
 
-def _segment_energy_in_unknowns(u, z):
-    return m._segment_energy(jnp.concatenate([u, z[18:]]))
+def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
+    return m._segment_energy(jnp.concatenate([u, z[18:]]), order)
 
 
 # jitted once per module, so that the parametrised tests share their compilations
 _alpha_hessian = jax.jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
 _closed_alpha_hessian = jax.jit(m._node_alpha_hessian)
-_segment_newton = jax.jit(m._segment_newton)
+_segment_gradient = jax.jit(m._segment_gradient)
+_segment_hessian = jax.jit(m._segment_hessian, static_argnums=1)
 _energy_grad = jax.jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
-_energy_hessian = jax.jit(jax.vmap(jax.hessian(_segment_energy_in_unknowns)))
+_energy_hessian = jax.jit(
+    jax.vmap(jax.hessian(_segment_energy_in_unknowns), (0, 0, None)), static_argnums=2
+)
 _residuals = jax.jit(jax.vmap(m._one_segment))
 _jacobian = jax.jit(m._segment_jacobian)
 N_KEYS = 12  # one key count for every fit here: one compilation
@@ -71,11 +74,17 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     x[:, 0:3] += np.asarray(2.0 * _key_tangents(jnp.asarray(times), keys))
     deltas = 2.0 * m._rel_log(keys[:-1], keys[1:])
     z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))
-    res, grad, hess = _segment_newton(z)
+    (res, grad), hess = _segment_gradient(z), _segment_hessian(z, m.QUAD_ORDER)
     np.testing.assert_allclose(res, _residuals(z), rtol=1e-12, atol=1e-12)
-    ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z)
+    ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z, m.QUAD_ORDER)
     assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
     assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
+    # the solver's: the Hessian of the coarser quadrature (exactly), close to the fine one
+    hess8 = _segment_hessian(z, m.HESSIAN_ORDER)
+    ref_h8 = _energy_hessian(z[:, :18], z, m.HESSIAN_ORDER)
+    assert float(jnp.max(jnp.abs(hess8 - ref_h8)) / jnp.max(jnp.abs(ref_h8))) < 1e-12
+    coarse = float(jnp.max(jnp.abs(hess8 - ref_h)) / jnp.max(jnp.abs(ref_h)))
+    assert 1e-6 < coarse < 5e-3, coarse  # measured 4e-5 (30 deg) to 9e-4 (175 deg)
     # the Gauss-Newton part alone is measurably different (what Newton adds)
     jac = _jacobian(z)[..., :18]
     gn = jnp.einsum("srp,srq->spq", jac, jac)
@@ -105,9 +114,11 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     times, keys = walk(N_KEYS, step, seed=12)
     c = qs.fit_minimal_acceleration(times, keys)
     assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
-    steps = int(c.stats["num_steps"])
-    # measured: 4 steps at 10-60 degrees, 7-17 at 175 (Gauss-Newton: 7-11 and 116-256)
-    assert steps <= (5 if step == 60 else 25), steps
+    steps, hessians = int(c.stats["num_steps"]), int(c.stats["num_hessians"])
+    # measured: 6-7 steps with one Hessian at 10-60 degrees, 13-21 steps with 9-15
+    # Hessians at 175 (Newton throughout: 4 and 7-21; Gauss-Newton: 7-11 and 116-256)
+    assert steps <= (8 if step == 60 else 25), steps
+    assert hessians <= (1 if step == 60 else steps), hessians
     lm = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12, linear_solver=qs.BlockTridiagonalNormal())
     ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=2000)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
@@ -129,3 +140,25 @@ def test_newton_recovers_from_a_bad_start():
     assert result == optx.RESULTS.successful
     ref = qs.fit_minimal_acceleration(times, keys)
     np.testing.assert_allclose(2.0 * float(problem.objective(x)), float(qs.energy(ref)), rtol=1e-9)
+
+
+def test_newton_throughout_and_under_vmap():
+    """`reuse=0` evaluates the Hessian at every step; so does every vmapped solve."""
+    times, keys = walk(N_KEYS, 60, seed=12)
+    lazy = qs.fit_minimal_acceleration(times, keys)
+    newton = qs.fit_minimal_acceleration(
+        times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, reuse=0.0)
+    )
+    assert int(newton.stats["num_hessians"]) == int(newton.stats["num_steps"]) <= 5
+    assert int(lazy.stats["num_hessians"]) < int(lazy.stats["num_steps"])
+    np.testing.assert_allclose(newton.velocities, lazy.velocities, atol=1e-8)
+
+    batch = [walk(N_KEYS, step, seed=20 + i) for i, step in enumerate((30, 60, 120))]
+    t = jnp.stack([jnp.asarray(b[0]) for b in batch])
+    k = jnp.stack([jnp.asarray(b[1]) for b in batch])
+    fitted = jax.vmap(qs.fit_minimal_acceleration)(t, k)
+    np.testing.assert_array_equal(fitted.stats["num_hessians"], fitted.stats["num_steps"])
+    for i in range(len(batch)):
+        one = qs.fit_minimal_acceleration(t[i], k[i])
+        np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-7)
+        np.testing.assert_allclose(fitted.accelerations[i], one.accelerations, atol=1e-6)

@@ -34,22 +34,23 @@ above the three-bubble curve (four bubbles made Newton stall at 1e-10).
 Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose
 squares sum to J. Each touches the unknowns of two neighbouring keys only, so the
 Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
-minimiser), damped Newton steps on the exact Hessian (`_segment_newton`: the
+minimiser), damped Newton steps on the Hessian (`_segment_hessian`: the
 Gauss-Newton part plus the curvature of the acceleration in closed form,
-`_node_alpha_hessian`), each an O(n) block Thomas solve, in a trust region,
-started from the flat cubic spline of the key steps (`_flat_start`, exact for
-keys about one axis) and working on unknowns scaled to the key intervals
-(`_Problem.scale`). Any optimistix least-squares solver, minimiser or
-root finder (or a jaxopt solver) can be passed instead. Gradients with respect
-to keys, times and end velocities come from the implicit function theorem
-(`_implicit`: the Hessian assembled from per-segment Hessians, solved by block
-Thomas), never by
-unrolling the solver.
+`_node_alpha_hessian`), each an O(n) block Thomas solve, in a trust region, and
+chord steps that keep the last Hessian and its factorisation while the gradient
+(`_segment_gradient`) contracts fast; started from the flat cubic spline of the
+key steps (`_flat_start`, exact for keys about one axis) and working on unknowns
+scaled to the key intervals (`_Problem.scale`). Any optimistix least-squares
+solver, minimiser or root finder (or a jaxopt solver) can be passed instead.
+Gradients with respect to keys, times and end velocities come from the implicit
+function theorem (`_implicit`: the Hessian assembled from per-segment Hessians,
+solved by block Thomas), never by unrolling the solver.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -68,12 +69,19 @@ from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
 from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
 from ._newton import BlockNewton
-from ._so3 import body_rates, coefficient_derivatives, coefficients, right_jacobian_solve
+from ._so3 import (
+    body_rates,
+    coefficient_derivatives,
+    coefficients,
+    inverse_coefficient,
+    right_jacobian_solve,
+)
 
 N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
 BLOCK = 6 + 3 * N_BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
-QUAD_ORDER = 12
+QUAD_ORDER = 12  # Gauss-Legendre nodes per segment of the energy
+HESSIAN_ORDER = 8  # nodes per segment of the Hessian that Newton steps use
 
 
 def _hermite_matrix() -> np.ndarray:
@@ -169,19 +177,20 @@ _Z_DELTA = slice(BLOCK + 6, BLOCK + 9)
 _Z_SIZE = BLOCK + 10
 
 
-def _one_segment(z: Array) -> Array:
-    """Weighted residuals `sqrt(h w_g) alpha(u_g)` `(QUAD_ORDER * 3,)` of one segment."""
-    nodes, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+def _one_segment(z: Array, order: int = QUAD_ORDER) -> Array:
+    """Weighted residuals `sqrt(h w_g) alpha(u_g)` `(order * 3,)` of one segment."""
+    nodes, weights = gauss_legendre(order, z.dtype)
     h = z[-1]
     c = _segment_coefficients(z[_Z_DELTA], h, z[_Z_LEFT], z[_Z_RIGHT])
     alpha = _segment_alpha(c, h, nodes)
     return (jnp.sqrt(h * weights)[:, None] * alpha).reshape(-1)
 
 
-# The segment basis and its first two u-derivatives at the residual's nodes,
-# `(3, QUAD_ORDER, 6 + N_BUBBLES)`, for the Jacobian's chain rule.
-def _basis_at_nodes() -> np.ndarray:
-    u = 0.5 * (np.polynomial.legendre.leggauss(QUAD_ORDER)[0] + 1.0)
+@functools.cache
+def _basis_at_nodes(order: int = QUAD_ORDER) -> np.ndarray:
+    """The segment basis and its first two u-derivatives at `order` Gauss-Legendre nodes,
+    `(3, order, 6 + N_BUBBLES)`, for the chain rule of the derivatives."""
+    u = 0.5 * (np.polynomial.legendre.leggauss(order)[0] + 1.0)
     k = np.arange(DEGREE + 1)
     powers = [
         u[:, None] ** k,
@@ -189,9 +198,6 @@ def _basis_at_nodes() -> np.ndarray:
         k * (k - 1) * u[:, None] ** np.maximum(k - 2, 0),
     ]
     return np.stack(powers) @ _HERMITE
-
-
-_BASIS_AT_NODES = _basis_at_nodes()
 
 
 def _node_alpha(y: Array) -> Array:
@@ -270,21 +276,17 @@ def _segment_jacobian(z: Array) -> Array:
     (float64, 2-core CPU; equal to 1e-13).
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
-    phi = jnp.asarray(_BASIS_AT_NODES, z.dtype)  # (order d, node g, basis m)
+    phi = jnp.asarray(_basis_at_nodes(), z.dtype)  # (order d, node g, basis m)
     h = z[:, -1]
     hh = h[:, None]
-    w0, a0, b0, b1 = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12]
+    w0, a0 = z[:, 0:3], z[:, 3:6]
     w1, a1, delta = z[:, 12:15], z[:, 15:18], z[:, _Z_DELTA]
     rdot1, rddot1 = _right_data(delta, w1, a1)
-
-    def right(x):  # (delta, w1, a1) -> (rdot1, rddot1), for its Jacobian (6, 9)
-        return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
-
-    dright = jax.vmap(jax.jacfwd(right))(jnp.concatenate([delta, w1, a1], axis=-1))
-    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
+    # d (rdot1, rddot1) / d (delta, w1, a1): (S, 6, 9)
+    dright = jax.vmap(jax.jacfwd(_right_end))(jnp.concatenate([delta, w1, a1], axis=-1))
     # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
     scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
-    y = jnp.einsum("dgm,sml->sgdl", phi, jnp.stack(data, axis=1)) * scale[:, None, :, None]
+    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, rdot1, rddot1)) * scale[:, None, :, None]
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys)  # (S, g, k, d, l): d alpha_k / d (r, r', r'')_d,l
@@ -408,8 +410,30 @@ def _right_end(x: Array) -> Array:
     return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
 
 
+def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array]:
+    """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
+
+    `rdot1 = D omega_1` and `rddot1 = D (alpha_1 - C(rdot1))` with `C` the
+    acceleration of `Exp(r)` at `(r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
+    the blocks are `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` from
+    `_node_alpha_jacobian`. (Forward mode over `(delta, omega_1, alpha_1)` took 0.9 s
+    of the fit's compilation; the `delta` columns serve only `_segment_jacobian`.)
+    """
+    k = _skew(delta)
+    c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[:, None, None]
+    d = jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
+    y = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)
+    a_v = _node_alpha_jacobian(y)[:, :, 1, :]  # (S, 3, 3): d alpha_k / d r'_l
+    zero = jnp.zeros_like(d)
+    top = jnp.concatenate([d, zero], axis=-1)
+    bottom = jnp.concatenate([-d @ a_v @ d, d], axis=-1)
+    return d, jnp.concatenate([top, bottom], axis=-2)
+
+
 def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
     """At the nodes of `basis`: `y = (r, r', r'')` `(S, g, 3, 3)` and `dy / d unknowns`.
+
+    `dright` `(S, 6, 6)`: `d (rdot1, rddot1) / d (omega_1, alpha_1)` (`_right_jacobian`).
 
     The left key's 12 unknowns enter `y_d` as `c[..., d, p] * I_3` (`c`: `(S, g, 3, 4)`,
     one coefficient per derivative order `d` and unknown group `p` = omega_0,
@@ -430,17 +454,59 @@ def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
     c4, c5 = ps[..., 4] * h3, ps[..., 5] * h3 * h3  # how rdot1, rddot1 enter y
     m_right = jnp.concatenate(
         [
-            times(c4, dright[:, 0:3, 3:6]) + times(c5, dright[:, 3:6, 3:6]),
-            times(c5, dright[:, 3:6, 6:9]),
+            times(c4, dright[:, 0:3, 0:3]) + times(c5, dright[:, 3:6, 0:3]),
+            times(c5, dright[:, 3:6, 3:6]),
         ],
         axis=-1,
     )
     return y, c, m_right, (c4, c5)
 
 
-def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
-    """Residuals `(S, 36)`, and the gradient `(S, 18)` and Hessian `(S, 18, 18)` of
-    each segment's energy `E = |res|^2 / 2` in its 18 unknowns (`z[:, :18]`).
+def _hermite_data(z: Array, rdot1: Array, rddot1: Array) -> Array:
+    """The 8 data `(S, 8, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives."""
+    hh = z[:, -1:]
+    w0, a0, b0, b1, delta = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12], z[:, _Z_DELTA]
+    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
+    return jnp.stack(data, axis=1)
+
+
+def _segment_gradient(z: Array) -> tuple[Array, Array]:
+    """Residuals `(S, 36)` and the gradient `(S, 18)` of each segment's energy
+    `E = |res|^2 / 2` in its 18 unknowns (`z[:, :18]`).
+
+    `dE / d y_g = A_g^T l_g` at every node (`_segment_hessian`), back to the 8 data of
+    the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h` per
+    u-derivative), then to the unknowns: the left key's directly (`h`, `h^2`, 1),
+    the right key's through the vector-Jacobian product of `_right_data`. 3.9 ms at
+    999 segments against 5.6 with the right end's Jacobian `(6, 9)` by forward mode and
+    the per-node `dy / d unknowns` of the Hessian (alternating runs); reverse mode
+    through `_node_alpha` instead of `_node_alpha_jacobian`: 4.4 ms.
+    """
+    _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+    h = z[:, -1]
+    hh = h[:, None]
+    delta = z[:, _Z_DELTA]
+    (rdot1, rddot1), right_vjp = jax.vjp(
+        lambda w, a: _right_data(delta, w, a), z[:, 12:15], z[:, 15:18]
+    )
+    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    ps = jnp.asarray(_basis_at_nodes(), z.dtype)[None] * scale[:, :, None, None]  # (S, d, g, m)
+    y = jnp.einsum("sdgm,sml->sgdl", ps, _hermite_data(z, rdot1, rddot1))
+    ys = y.reshape(*y.shape[:2], 9)
+    alpha = _node_alpha(ys)  # (S, g, 3)
+    jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
+    sw2 = hh * weights[None, :]  # s_g^2
+    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, sw2[..., None] * alpha).reshape(y.shape)
+    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    g_w1, g_a1 = right_vjp((hh * gd[:, 4], hh * hh * gd[:, 5]))
+    res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
+    grad = [hh * gd[:, 1], hh * hh * gd[:, 2], gd[:, 6], gd[:, 7], g_w1, g_a1]
+    return res, jnp.concatenate(grad, axis=-1)
+
+
+def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
+    """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
+    unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes.
 
     With `y_g = (r, r', r'')` at node `g`, linear in the unknowns except through the
     right-end data `rho = _right_end(delta, omega_1, alpha_1)`, and
@@ -452,26 +518,27 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     `s_g^2 A^T A + W` is formed per node and contracted once; the Gauss-Newton part
     `J^T J` apart (a `(36, 18)` Jacobian, then its square) is ~14k more
     multiply-adds per segment (the time difference was within this machine's noise).
+
+    The solver's Newton steps take it at `HESSIAN_ORDER` = 8 nodes, the energy and
+    its gradient at `QUAD_ORDER` = 12: the Hessian differs from the 12-node one by
+    4e-5 (30-degree steps) to 9e-4 (175 degrees, relative), which changes the
+    result not at all (the gradient defines the optimum) and the step counts little
+    (12 walks of 10-1000 keys: 91 Newton steps against 82, the same 4 at 10-60
+    degrees), and costs 29-31 ms against 40 at 999 segments (the gradient included).
     """
-    _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
+    _, weights = gauss_legendre(order, z.dtype)
     h = z[:, -1]
-    hh = h[:, None]
-    w0, a0, b0, b1 = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12]
-    w1, a1, delta = z[:, 12:15], z[:, 15:18], z[:, _Z_DELTA]
-    xr = jnp.concatenate([delta, w1, a1], axis=-1)
+    delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
     rdot1, rddot1 = _right_data(delta, w1, a1)
-    dright = jax.vmap(jax.jacfwd(_right_end))(xr)  # (S, 6, 9)
-    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
-    y, c, m_right, (c4, c5) = _node_inputs(z, _BASIS_AT_NODES, jnp.stack(data, axis=1), dright)
+    dmat, dright = _right_jacobian(delta, rdot1)
+    data = _hermite_data(z, rdot1, rddot1)
+    y, c, m_right, (c4, c5) = _node_inputs(z, _basis_at_nodes(order), data, dright)
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
-    sw2 = hh * weights[None, :]  # s_g^2
-    res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
+    sw2 = h[:, None] * weights[None, :]  # s_g^2
     lam = sw2[..., None] * alpha  # dE / d alpha_g
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
-    grad_left = jnp.einsum("sgdp,sgdl->spl", c, grad_y).reshape(-1, 12)
-    grad = jnp.concatenate([grad_left, jnp.einsum("sgdlq,sgdl->sq", m_right, grad_y)], -1)
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = (curv + _node_alpha_hessian(ys, lam)).reshape(*y.shape, 3, 3)  # (S, g, d, l, e, k)
     # M^T C M with the left block of M Kronecker (`c x I_3`): half the multiply-adds of
@@ -498,12 +565,11 @@ def _segment_newton(z: Array) -> tuple[Array, Array, Array]:
     # the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
     # the r'-block of `_node_alpha_hessian` at (delta, rdot1, 0). (`jax.hessian` of
     # `_right_end` here took 7 s to compile.)
-    dmat = dright[:, 0:3, 3:6]
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
     y_c = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)
     w_c = _node_alpha_hessian(y_c, lam_c)[:, 3:6, 3:6]
     h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
-    return res, grad, hess.at[:, 12:15, 12:15].add(h_rho)
+    return hess.at[:, 12:15, 12:15].add(h_rho)
 
 
 @jax.custom_jvp
@@ -606,17 +672,29 @@ def _key_deltas(keys: Array) -> Array:
     return 2.0 * _rel_log(keys[:-1], keys[1:])
 
 
-def _newton_system(y: Array, problem: _Problem):
-    """`(f, (grad, (diag, lower, upper)))` of the scaled objective, for `BlockNewton`."""
+def _newton_gradient(y: Array, problem: _Problem):
+    """`(f, grad)` of the scaled objective in the scaled unknowns `y`, for `BlockNewton`."""
     mask, scale = problem.mask, problem.scale
     rs2 = problem.residual_scale**2
-    res, gz, hess = _segment_newton(problem.segment_inputs(y * scale))
+    res, gz = _segment_gradient(problem.segment_inputs(y * scale))
     pin = jnp.where(mask, y - problem.fixed / scale, 0.0)
     f = 0.5 * (rs2 * jnp.sum(res * res) + jnp.sum(pin * pin))
+    return f, _free_weight(problem) * _key_gradient(rs2 * gz, y.shape) + pin
+
+
+def _newton_hessian(y: Array, problem: _Problem) -> tuple[Array, Array, Array]:
+    """The Hessian blocks `(diag, lower, upper)` of the scaled objective (`BlockNewton.hessian`).
+
+    Per segment at `HESSIAN_ORDER` nodes (`_segment_hessian`).
+    """
+    z = problem.segment_inputs(y * problem.scale)
+    hess = problem.residual_scale**2 * _segment_hessian(z, HESSIAN_ORDER)
+    return _key_hessian(hess, _free_weight(problem), problem.mask)
+
+
+def _free_weight(problem: _Problem) -> Array:
     # in y = x / scale: rows and columns weighted by the scale of the free unknowns
-    weight = (~mask).astype(y.dtype) * scale
-    grad = weight * _key_gradient(rs2 * gz, y.shape) + pin
-    return f, (grad, _key_hessian(rs2 * hess, weight, mask))
+    return (~problem.mask).astype(problem.scale.dtype) * problem.scale
 
 
 def _key_gradient(gz: Array, shape: tuple[int, int]) -> Array:
@@ -662,8 +740,8 @@ def _segment_inputs(x: Array, deltas: Array, h: Array) -> Array:
     return jnp.concatenate([x[:-1], x[1:, :6], deltas, h[:, None]], axis=-1)
 
 
-def _segment_energy(z: Array) -> Array:
-    r = _one_segment(z)
+def _segment_energy(z: Array, order: int = QUAD_ORDER) -> Array:
+    r = _one_segment(z, order)
     return 0.5 * jnp.sum(r * r)
 
 
@@ -806,7 +884,7 @@ def default_solver(dtype) -> BlockNewton:
     """The solver `fit_minimal_acceleration` uses for keys of `dtype`.
 
     `BlockNewton`: damped Newton steps on the exact, block-tridiagonal Hessian of
-    `J` (`_segment_newton`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
+    `J` (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region. Build your own to change tolerances.
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
@@ -828,7 +906,7 @@ def default_solver(dtype) -> BlockNewton:
     # Tolerances on the step and the energy change: J converges quadratically, and
     # at 1e-8 it is at machine precision and the unknowns within ~1e-8 of the limit.
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return BlockNewton(rtol=tol, atol=tol)
+    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian)
 
 
 def fit_minimal_acceleration(
@@ -994,8 +1072,9 @@ def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     # (the Hessian of J) is block tridiagonal: the dense default would be O(n^3).
     adjoint = optx.ImplicitAdjoint(linear_solver=BlockTridiagonal())
     if isinstance(solver, BlockNewton):
+        solver = dataclasses.replace(solver, hessian=_newton_hessian)
         sol = optx.minimise(
-            _newton_system,
+            _newton_gradient,
             solver,
             y0,
             problem,

@@ -11,6 +11,11 @@ the Hessian's blocks `(n, b, b)` (`lower[0]` and `upper[-1]` zero), so each
 step costs one evaluation of the objective with its derivatives and one banded
 solve, and no Hessian-vector probing. Use it through `optimistix.minimise(fn,
 BlockNewton(...), y0, args, has_aux=True)`.
+
+Or `fn(y, args)` returns `(f, grad)` and the field `hessian(y, args)` the blocks:
+then a step may keep the last Hessian and its factorisation (a chord step,
+Kantorovich's simplified Newton method) while the gradient contracts fast, and
+evaluates `hessian` only when it does not.
 """
 
 from __future__ import annotations
@@ -23,7 +28,26 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._banded import block_thomas
+from ._banded import block_factor, block_solve, block_thomas
+
+
+@jax.custom_batching.custom_vmap
+def _unless_batched(flag: Bool[Array, ""]) -> Bool[Array, ""]:
+    """`flag`, or `True` when vmapped with `flag` batched (see the rule below)."""
+    return flag
+
+
+@_unless_batched.def_vmap
+def _unless_batched_rule(axis_size, in_batched, flag):
+    # Under `jax.vmap` a `lax.cond` whose predicate differs between members runs both
+    # branches for all of them, so a chord step (the kept Hessian) saves nothing and
+    # only adds steps: measured on 1000 vmapped fits of 20 keys, 6.2 s against 3.0 s
+    # with a fresh Hessian every step. A batched flag becomes one unbatched `True`:
+    # vmapped solves take Newton steps and the cond stays a real branch.
+    del axis_size
+    if in_batched[0]:
+        return jnp.array(True), False
+    return flag, False
 
 
 def block_matvec(blocks: tuple[Array, Array, Array], v: Array) -> Array:
@@ -45,10 +69,13 @@ class _State(eqx.Module):
     f: Float[Array, ""]
     grad: Array
     hessian: tuple[Array, Array, Array]
+    factors: tuple[Array, Array]  # block_factor of hessian + damping I (chord steps)
     damping: Float[Array, ""]
     terminate: Bool[Array, ""]
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
+    fresh: Bool[Array, ""]  # evaluate the Hessian at the next point
+    num_hessians: Int[Array, ""]
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -78,10 +105,23 @@ class BlockNewton(optx.AbstractMinimiser):
       (measured with optimistix's Levenberg-Marquardt on the spline energy: 5 of
       11 steps at 30-degree steps; at 175 degrees and 1000 keys it never met the
       tolerance in 256 steps).
+    - `hessian`: optionally a function `(y, args) -> (diag, lower, upper)`; then
+      `fn` returns `(f, grad)` only. A step then keeps the last Hessian and its
+      factorisation (a chord step: one gradient and two block sweeps) after the
+      first step and while each accepted step shrinks the gradient's norm by at
+      least `reuse`; otherwise, and after a rejected step, `hessian` is evaluated
+      anew. Under `jax.vmap`, where a branch taken by some members costs every
+      member, every step evaluates it (plain Newton). `stats["num_hessians"]`
+      counts the evaluations.
+    - `reuse`: the contraction that keeps the Hessian (0: never keep it). On the
+      spline energy at 1000 keys a Hessian costs ~7x a gradient; 0.1 took 116
+      steps with 58 Hessians over the 12 walks of the fit's default solver
+      (0.05: 113 / 62, 0.2: 135 / 64, Newton throughout: 91 / 91).
 
-    `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))` (module
-    docstring). Indefinite Hessians are allowed: a step the model does not
-    predict to descend is rejected and the damping grows until it does.
+    `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
+    with `hessian` given (module docstring). Indefinite Hessians are allowed: a
+    step the model does not predict to descend is rejected and the damping grows
+    until it does.
     """
 
     rtol: float
@@ -91,25 +131,47 @@ class BlockNewton(optx.AbstractMinimiser):
     rounding: float = 100.0
     decrease: float = 100.0
     increase: float = 10.0
+    hessian: Any = None
+    reuse: float = 0.1
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
-        del fn, args, options, f_struct, tags
-        grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct)
+        del fn, options, f_struct, tags
+        if self.hessian is None:
+            struct = aux_struct
+        else:
+            struct = (aux_struct, jax.eval_shape(self.hessian, y, args))
+        grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), struct)
+        factors = () if self.hessian is None else (hessian[0], hessian[0])
         return _State(
             first_step=jnp.array(True),
             y_eval=y,
             f=jnp.zeros((), y.dtype),
             grad=grad,
             hessian=hessian,
+            factors=factors,
             damping=jnp.asarray(self.initial_damping, y.dtype),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
+            fresh=jnp.array(True),
+            num_hessians=jnp.array(0),
         )
 
     def step(self, fn, y, args, options, state: _State, tags):
         del options, tags
-        f_eval, (grad_eval, hessian_eval) = fn(state.y_eval, args)
+
+        # whether the Hessian is evaluated here (always, under vmap: `_unless_batched`)
+        fresh_now = _unless_batched(state.fresh)
+        if self.hessian is None:
+            f_eval, (grad_eval, hessian_eval) = fn(state.y_eval, args)
+        else:
+            f_eval, grad_eval = fn(state.y_eval, args)
+            hessian_eval = jax.lax.cond(
+                fresh_now,
+                lambda y_eval: self.hessian(y_eval, args),
+                lambda _: state.hessian,  # a chord step
+                state.y_eval,
+            )
         diff = state.y_eval - y
         predicted = _model_change(state.grad, state.hessian, diff)
         actual = f_eval - state.f
@@ -136,7 +198,19 @@ class BlockNewton(optx.AbstractMinimiser):
 
         diag, lower, upper = hessian_new
         eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
-        step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
+        if self.hessian is None:
+            factors = ()
+            step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
+        else:
+            # After an accepted chord step the kept factorisation serves (its damping
+            # may be larger than the current one: a slightly shorter step); a new
+            # Hessian or a grown damping (a rejected step) is factored anew.
+            factors = jax.lax.cond(
+                _unless_batched(state.fresh | ~accept),
+                lambda: block_factor(diag + damping * eye, lower, upper),
+                lambda: state.factors,
+            )
+            step = -block_solve(factors, lower, grad_new)
         # Converged when the step just taken was small, or when the Newton step from
         # here is (the Newton decrement test, Boyd & Vandenberghe 9.5.1): undamped
         # enough to be Newton's, and its predicted change below tolerance. The second
@@ -146,18 +220,26 @@ class BlockNewton(optx.AbstractMinimiser):
         newton = accept & (damping <= self.initial_damping) & jnp.all(jnp.isfinite(step))
         terminate = accept & ~state.first_step & small(diff, actual)
         terminate = terminate | (newton & small(step, predicted_next))
+        # Keep the Hessian for the next evaluation while the gradient contracts
+        # by `reuse` per accepted step (and after the first, a full Newton step).
+        contracted = self.norm(grad_new) <= self.reuse * self.norm(state.grad)
+        fresh = ~(accept & (state.first_step | contracted) & (self.reuse > 0))
         new_state = _State(
             first_step=jnp.array(False),
             y_eval=y_new + step,
             f=f_new,
             grad=grad_new,
             hessian=hessian_new,
+            factors=factors,
             damping=damping,
             terminate=terminate,
             result=optx.RESULTS.successful,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
+            fresh=fresh,
+            num_hessians=state.num_hessians + fresh_now.astype(int),
         )
-        return y_new, new_state, (grad_new, hessian_new)
+        aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
+        return y_new, new_state, aux
 
     def terminate(self, fn, y, args, options, state: _State, tags):
         return state.terminate, state.result
@@ -166,4 +248,7 @@ class BlockNewton(optx.AbstractMinimiser):
         # After convergence `y_eval = y + step`, the (tiny) Newton step from the last
         # accepted point; otherwise the last accepted point.
         y = jnp.where(state.terminate & jnp.all(jnp.isfinite(state.y_eval)), state.y_eval, y)
-        return y, aux, {"num_accepted_steps": state.num_accepted_steps}
+        stats = {"num_accepted_steps": state.num_accepted_steps}
+        if self.hessian is not None:
+            stats["num_hessians"] = state.num_hessians
+        return y, aux, stats
