@@ -143,7 +143,7 @@ def test_newton_recovers_from_a_bad_start():
 
 
 def test_newton_throughout_and_under_vmap():
-    """`reuse=0` evaluates the Hessian at every step; so does every vmapped solve."""
+    """`reuse=0` evaluates the Hessian at every step; vmapped solves share the decision."""
     times, keys = walk(N_KEYS, 60, seed=12)
     lazy = qs.fit_minimal_acceleration(times, keys)
     newton = qs.fit_minimal_acceleration(
@@ -157,7 +157,8 @@ def test_newton_throughout_and_under_vmap():
     t = jnp.stack([jnp.asarray(b[0]) for b in batch])
     k = jnp.stack([jnp.asarray(b[1]) for b in batch])
     fitted = jax.vmap(qs.fit_minimal_acceleration)(t, k)
-    np.testing.assert_array_equal(fitted.stats["num_hessians"], fitted.stats["num_steps"])
+    hessians = np.asarray(fitted.stats["num_hessians"])
+    assert np.all(hessians < np.asarray(fitted.stats["num_steps"])), hessians
     for i in range(len(batch)):
         one = qs.fit_minimal_acceleration(t[i], k[i])
         np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-7)

@@ -672,11 +672,33 @@ def _key_deltas(keys: Array) -> Array:
     return 2.0 * _rel_log(keys[:-1], keys[1:])
 
 
+CHUNK = 1024  # most segments per chunk of the solver's per-segment work (`_by_chunks`)
+
+
+def _by_chunks(fn, z: Array):
+    """`fn(z)` for a per-segment `fn` of `(S, _Z_SIZE)` inputs, in chunks of <= `CHUNK`.
+
+    Equal chunks (the last input repeated to fill them) through `lax.map`. At 10^4
+    keys the Hessian took 310-390 ms in one piece and 172-179 ms in chunks of 1000
+    (the gradient 59-77 against 37-42 ms): its per-node intermediates (~50 MB for
+    `curv`) no longer leave the cache. At 1000 keys chunks of 128-500 were no
+    faster.
+    """
+    s = z.shape[0]
+    k = -(-s // CHUNK)
+    if k == 1:
+        return fn(z)
+    size = -(-s // k)
+    z = jnp.concatenate([z, jnp.broadcast_to(z[-1:], (k * size - s, z.shape[1]))])
+    out = jax.lax.map(fn, z.reshape(k, size, z.shape[1]))
+    return jax.tree_util.tree_map(lambda o: o.reshape(k * size, *o.shape[2:])[:s], out)
+
+
 def _newton_gradient(y: Array, problem: _Problem):
     """`(f, grad)` of the scaled objective in the scaled unknowns `y`, for `BlockNewton`."""
     mask, scale = problem.mask, problem.scale
     rs2 = problem.residual_scale**2
-    res, gz = _segment_gradient(problem.segment_inputs(y * scale))
+    res, gz = _by_chunks(_segment_gradient, problem.segment_inputs(y * scale))
     pin = jnp.where(mask, y - problem.fixed / scale, 0.0)
     f = 0.5 * (rs2 * jnp.sum(res * res) + jnp.sum(pin * pin))
     return f, _free_weight(problem) * _key_gradient(rs2 * gz, y.shape) + pin
@@ -688,7 +710,8 @@ def _newton_hessian(y: Array, problem: _Problem) -> tuple[Array, Array, Array]:
     Per segment at `HESSIAN_ORDER` nodes (`_segment_hessian`).
     """
     z = problem.segment_inputs(y * problem.scale)
-    hess = problem.residual_scale**2 * _segment_hessian(z, HESSIAN_ORDER)
+    hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
+    hess = problem.residual_scale**2 * hess
     return _key_hessian(hess, _free_weight(problem), problem.mask)
 
 

@@ -32,21 +32,21 @@ from ._banded import block_factor, block_solve, block_thomas
 
 
 @jax.custom_batching.custom_vmap
-def _unless_batched(flag: Bool[Array, ""]) -> Bool[Array, ""]:
-    """`flag`, or `True` when vmapped with `flag` batched (see the rule below)."""
+def _any_member(flag: Bool[Array, ""]) -> Bool[Array, ""]:
+    """`flag`; under `jax.vmap` with `flag` batched, one unbatched `any(flag)`."""
     return flag
 
 
-@_unless_batched.def_vmap
-def _unless_batched_rule(axis_size, in_batched, flag):
+@_any_member.def_vmap
+def _any_member_rule(axis_size, in_batched, flag):
     # Under `jax.vmap` a `lax.cond` whose predicate differs between members runs both
-    # branches for all of them, so a chord step (the kept Hessian) saves nothing and
-    # only adds steps: measured on 1000 vmapped fits of 20 keys, 6.2 s against 3.0 s
-    # with a fresh Hessian every step. A batched flag becomes one unbatched `True`:
-    # vmapped solves take Newton steps and the cond stays a real branch.
+    # branches for all of them: per-member chord steps saved nothing and only added
+    # steps (1000 vmapped fits of 20 keys: 6.2-6.4 s, against 3.0 s with a Hessian at
+    # every step). With one decision for the batch, the cond stays a real branch: a
+    # Hessian when any member needs one, for all (6 steps with 2 Hessians, 2.3-2.6 s).
     del axis_size
     if in_batched[0]:
-        return jnp.array(True), False
+        return jnp.any(flag), False
     return flag, False
 
 
@@ -111,8 +111,8 @@ class BlockNewton(optx.AbstractMinimiser):
       first step and while each accepted step shrinks the gradient's norm by at
       least `reuse`; otherwise, and after a rejected step, `hessian` is evaluated
       anew. Under `jax.vmap`, where a branch taken by some members costs every
-      member, every step evaluates it (plain Newton). `stats["num_hessians"]`
-      counts the evaluations.
+      member, the members decide together: all evaluate it when any needs it.
+      `stats["num_hessians"]` counts the evaluations.
     - `reuse`: the contraction that keeps the Hessian (0: never keep it). On the
       spline energy at 1000 keys a Hessian costs ~7x a gradient; 0.1 took 116
       steps with 58 Hessians over the 12 walks of the fit's default solver
@@ -160,18 +160,10 @@ class BlockNewton(optx.AbstractMinimiser):
     def step(self, fn, y, args, options, state: _State, tags):
         del options, tags
 
-        # whether the Hessian is evaluated here (always, under vmap: `_unless_batched`)
-        fresh_now = _unless_batched(state.fresh)
         if self.hessian is None:
             f_eval, (grad_eval, hessian_eval) = fn(state.y_eval, args)
         else:
             f_eval, grad_eval = fn(state.y_eval, args)
-            hessian_eval = jax.lax.cond(
-                fresh_now,
-                lambda y_eval: self.hessian(y_eval, args),
-                lambda _: state.hessian,  # a chord step
-                state.y_eval,
-            )
         diff = state.y_eval - y
         predicted = _model_change(state.grad, state.hessian, diff)
         actual = f_eval - state.f
@@ -190,7 +182,20 @@ class BlockNewton(optx.AbstractMinimiser):
         y_new = pick(state.y_eval, y)
         f_new = pick(f_eval, state.f)
         grad_new = pick(grad_eval, state.grad)
-        hessian_new = pick(hessian_eval, state.hessian)
+        if self.hessian is None:
+            hessian_new = pick(hessian_eval, state.hessian)
+            refresh = jnp.array(True)
+        else:
+            # The Hessian at the new point, where one is due (`state.fresh`) and the
+            # point accepted: a rejected step needs none. Under vmap (`_any_member`)
+            # all members evaluate it when one needs it (a finished member never does),
+            # and `pick` keeps the old one where the step was rejected.
+            refresh = _any_member(state.fresh & accept & ~state.terminate)
+            hessian_new = jax.lax.cond(
+                refresh,
+                lambda: pick(self.hessian(state.y_eval, args), state.hessian),
+                lambda: state.hessian,  # a chord step, or a rejected one
+            )
 
         def small(dy, fy):
             size = self.norm(jnp.abs(dy) / (self.atol + self.rtol * jnp.abs(y_new))) < 1
@@ -206,7 +211,7 @@ class BlockNewton(optx.AbstractMinimiser):
             # may be larger than the current one: a slightly shorter step); a new
             # Hessian or a grown damping (a rejected step) is factored anew.
             factors = jax.lax.cond(
-                _unless_batched(state.fresh | ~accept),
+                _any_member((state.fresh | ~accept) & ~state.terminate),
                 lambda: block_factor(diag + damping * eye, lower, upper),
                 lambda: state.factors,
             )
@@ -236,7 +241,7 @@ class BlockNewton(optx.AbstractMinimiser):
             result=optx.RESULTS.successful,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
             fresh=fresh,
-            num_hessians=state.num_hessians + fresh_now.astype(int),
+            num_hessians=state.num_hessians + refresh.astype(int),
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
