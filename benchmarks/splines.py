@@ -122,14 +122,19 @@ def bench_fit(sizes, repeat: int):
         times, keys = walk(n, 60, seed=n)
         rot = Rotation.from_quat(keys, scalar_first=True)
         t_scipy = median_time(lambda: RotationSpline(times, rot), repeat)
-        fit = jax.jit(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients)
+
+        def fit_stats(t, k):
+            c = qs.fit_minimal_acceleration(t, k)
+            return c.coefficients, c.stats["num_steps"], c.stats["num_hessians"]
+
+        fit = jax.jit(fit_stats)
         tj, kj = jnp.asarray(times), jnp.asarray(keys)
         t0 = time.perf_counter()
         compiled = fit.lower(tj, kj).compile()
         t_compile = time.perf_counter() - t0
-        reps = repeat if n <= 1000 else 1
+        reps = repeat if n <= 1000 else 3
         t_fit = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), reps)
-        steps = int(qs.fit_minimal_acceleration(tj, kj).stats["num_steps"]) if n <= 1000 else None
+        _, steps, hessians = compiled(tj, kj)
         rows.append(
             {
                 "n": n,
@@ -137,10 +142,14 @@ def bench_fit(sizes, repeat: int):
                 "compile_s": t_compile,
                 "scipy_ms": t_scipy * 1e3,
                 "ratio": t_fit / t_scipy,
-                "steps": steps,
+                "steps": int(steps),
+                "hessians": int(hessians),
             }
         )
     return rows
+
+
+CHUNK = 50  # key sets per vmap in the chunked batch
 
 
 def bench_batch(batch: int, n: int):
@@ -151,20 +160,27 @@ def bench_batch(batch: int, n: int):
     for i in range(batch):
         RotationSpline(times[i], Rotation.from_quat(keys[i], scalar_first=True))
     t_scipy = time.perf_counter() - t0
-    fit = jax.jit(jax.vmap(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients))
+
+    def one(tk):
+        return qs.fit_minimal_acceleration(tk[0], tk[1]).coefficients
+
     tj, kj = jnp.asarray(times), jnp.asarray(keys)
-    t0 = time.perf_counter()
-    compiled = fit.lower(tj, kj).compile()
-    t_compile = time.perf_counter() - t0
-    t_fit = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
-    return {
-        "batch": batch,
-        "n": n,
-        "quatjax_s": t_fit,
-        "compile_s": t_compile,
-        "scipy_loop_s": t_scipy,
-        "speedup": t_scipy / t_fit,
+    out = {"batch": batch, "n": n, "scipy_loop_s": t_scipy}
+    # one vmap over the whole batch, and vmaps over chunks of `CHUNK` (`lax.map`): the
+    # members of a vmapped solve all run until the slowest has converged, and the
+    # chunks keep the per-segment work in cache
+    variants = {
+        "vmap": jax.vmap(lambda t, k: one((t, k))),
+        "chunked": lambda t, k: jax.lax.map(one, (t, k), batch_size=CHUNK),
     }
+    for name, fn in variants.items():
+        fit = jax.jit(fn)
+        t0 = time.perf_counter()
+        compiled = fit.lower(tj, kj).compile()
+        out[f"{name}_compile_s"] = time.perf_counter() - t0
+        out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
+        out[f"{name}_speedup"] = t_scipy / out[f"{name}_s"]
+    return out
 
 
 def bench_energy():
@@ -283,20 +299,22 @@ def markdown(results) -> str:
     out.append(sampling_table(results["sampling"]))
     out.append("\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`):\n")
     out.append(
-        "| keys | quatjax fit (ms) | solver steps | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
+        "| keys | quatjax fit (ms) | solver steps (Hessians) | compile (s) | SciPy (ms) "
+        "| quatjax / SciPy |\n"
         "| ---: | ---: | ---: | ---: | ---: | ---: |"
     )
     for r in results["fit"]:
-        steps = "" if r["steps"] is None else r["steps"]
         out.append(
-            f"| {r['n']} | {r['quatjax_ms']:.1f} | {steps} | {r['compile_s']:.1f} | "
-            f"{r['scipy_ms']:.2f} | {r['ratio']:.0f}x |"
+            f"| {r['n']} | {r['quatjax_ms']:.1f} | {r['steps']} ({r['hessians']}) | "
+            f"{r['compile_s']:.1f} | {r['scipy_ms']:.2f} | {r['ratio']:.1f}x |"
         )
     b = results["batch"]
     out.append(
-        f"\nBatch: {b['batch']} curves x {b['n']} keys, one vmapped fit {b['quatjax_s']:.2f} s "
-        f"(compile {b['compile_s']:.1f} s) vs a Python loop of SciPy {b['scipy_loop_s']:.2f} s: "
-        f"{b['speedup']:.2f}x.\n"
+        f"\nBatch: {b['batch']} curves x {b['n']} keys against a Python loop of SciPy "
+        f"({b['scipy_loop_s']:.2f} s): one vmapped fit {b['vmap_s']:.2f} s "
+        f"(compile {b['vmap_compile_s']:.1f} s, {b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
+        f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
+        f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x).\n"
     )
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
     names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]

@@ -906,9 +906,11 @@ def _end_velocity(v, name: str, dtype) -> Array:
 def default_solver(dtype) -> BlockNewton:
     """The solver `fit_minimal_acceleration` uses for keys of `dtype`.
 
-    `BlockNewton`: damped Newton steps on the exact, block-tridiagonal Hessian of
-    `J` (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
-    trust region. Build your own to change tolerances.
+    `BlockNewton`: damped Newton steps on the block-tridiagonal Hessian of `J`
+    (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
+    trust region, and chord steps that keep the last Hessian and its factorisation
+    while the gradient contracts ten-fold per step. Build your own to change
+    tolerances (`fit_minimal_acceleration` supplies its `hessian`).
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
     # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
@@ -921,6 +923,10 @@ def default_solver(dtype) -> BlockNewton:
     # - BlockNewton from `_flat_start` (the numbers above started from Catmull-Rom
     #   tangents) and stopping on the Newton step: 82, 4 at 10-60 degrees, 7-17 at
     #   175; J equal to 13 digits.
+    # - with the Hessian at 8 nodes: 91 (the same 4 at 10-60 degrees); with chord
+    #   steps (`reuse=0.1`, no Hessian after a rejected step): 116 steps with 46
+    #   Hessians, 6-7 steps with one Hessian at 10-60 degrees; J equal to 13 digits.
+    #   1000 keys at 60 degrees: 69-92 ms against 147-188 (two benchmark runs).
     # A Newton step costs ~1.8x a Gauss-Newton one (the Hessian's second-order part,
     # `_node_alpha_hessian`); fits of 1000 keys at 60 degrees 343 ms (LM, 11 steps)
     # against ~290 ms (5 steps), a vmapped 1000 x 20 keys 7.3 s against 6.4 s.
