@@ -69,7 +69,8 @@ class _State(eqx.Module):
     f: Float[Array, ""]
     grad: Array
     hessian: tuple[Array, Array, Array]
-    factors: tuple[Array, Array]  # block_factor of hessian + damping I (chord steps)
+    factors: tuple[Array, Array]  # block_factor of hessian + factor_damping I (chord steps)
+    factor_damping: Float[Array, ""]
     damping: Float[Array, ""]
     terminate: Bool[Array, ""]
     result: optx.RESULTS
@@ -150,6 +151,7 @@ class BlockNewton(optx.AbstractMinimiser):
             grad=grad,
             hessian=hessian,
             factors=factors,
+            factor_damping=jnp.asarray(self.initial_damping, y.dtype),
             damping=jnp.asarray(self.initial_damping, y.dtype),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
@@ -205,17 +207,19 @@ class BlockNewton(optx.AbstractMinimiser):
         diag, lower, upper = hessian_new
         eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
         if self.hessian is None:
-            factors = ()
+            factors, factor_damping = (), damping
             step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
         else:
             # After an accepted chord step the kept factorisation serves (its damping
             # may be larger than the current one: a slightly shorter step); a new
             # Hessian or a grown damping (a rejected step) is factored anew.
+            refactor = _any_member((state.fresh | ~accept) & ~state.terminate)
             factors = jax.lax.cond(
-                _any_member((state.fresh | ~accept) & ~state.terminate),
+                refactor,
                 lambda: block_factor(diag + damping * eye, lower, upper),
                 lambda: state.factors,
             )
+            factor_damping = jnp.where(refactor, damping, state.factor_damping)
             step = -block_solve(factors, lower, grad_new)
         # Converged when the step just taken was small, or when the Newton step from
         # here is (the Newton decrement test, Boyd & Vandenberghe 9.5.1): undamped
@@ -223,7 +227,9 @@ class BlockNewton(optx.AbstractMinimiser):
         # test ends the solve one evaluation earlier; `postprocess` then returns
         # `y + step`, which is closer still (Newton converges quadratically).
         predicted_next = _model_change(grad_new, hessian_new, step)
-        newton = accept & (damping <= self.initial_damping) & jnp.all(jnp.isfinite(step))
+        # (the damping the step was solved with: a kept factorisation's may be larger)
+        undamped = jnp.maximum(damping, factor_damping) <= self.initial_damping
+        newton = accept & undamped & jnp.all(jnp.isfinite(step))
         terminate = accept & ~state.first_step & small(diff, actual)
         terminate = terminate | (newton & small(step, predicted_next))
         # Keep the Hessian for the next evaluation while the gradient contracts
@@ -237,6 +243,7 @@ class BlockNewton(optx.AbstractMinimiser):
             grad=grad_new,
             hessian=hessian_new,
             factors=factors,
+            factor_damping=factor_damping,
             damping=damping,
             terminate=terminate,
             result=optx.RESULTS.successful,
