@@ -115,7 +115,7 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     c = qs.fit_minimal_acceleration(times, keys)
     assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
     steps, hessians = int(c.stats["num_steps"]), int(c.stats["num_hessians"])
-    # measured: 6-7 steps with one Hessian at 10-60 degrees, 13-21 steps with 9-15
+    # measured: 5-7 steps with one Hessian at 10-60 degrees, 13-21 steps with 6-12
     # Hessians at 175 (Newton throughout: 4 and 7-21; Gauss-Newton: 7-11 and 116-256)
     assert steps <= (8 if step == 60 else 25), steps
     assert hessians <= (1 if step == 60 else steps), hessians

@@ -925,7 +925,7 @@ def default_solver(dtype) -> BlockNewton:
     #   175; J equal to 13 digits.
     # - with the Hessian at 8 nodes: 91 (the same 4 at 10-60 degrees); with chord
     #   steps (`reuse=0.1`, no Hessian after a rejected step): 116 steps with 46
-    #   Hessians, 6-7 steps with one Hessian at 10-60 degrees; J equal to 13 digits.
+    #   Hessians, 5-7 steps with one Hessian at 10-60 degrees; J equal to 13 digits.
     #   1000 keys at 60 degrees: 69-92 ms against 147-188 (two benchmark runs).
     # A Newton step costs ~1.8x a Gauss-Newton one (the Hessian's second-order part,
     # `_node_alpha_hessian`); fits of 1000 keys at 60 degrees 343 ms (LM, 11 steps)
