@@ -1,5 +1,7 @@
 """The default solver: `BlockNewton` and the exact segment Hessians it is given."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -163,3 +165,20 @@ def test_newton_throughout_and_under_vmap():
         one = qs.fit_minimal_acceleration(t[i], k[i])
         np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-7)
         np.testing.assert_allclose(fitted.accelerations[i], one.accelerations, atol=1e-6)
+
+
+def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
+    """`_by_chunks` (used above 1024 segments): equal chunks, padding dropped."""
+    times, keys = walk(N_KEYS, 90, seed=6)
+    keys = qs._curve.unflip(jnp.asarray(keys))
+    x = np.random.default_rng(3).normal(size=(N_KEYS, m.BLOCK))
+    deltas = 2.0 * m._rel_log(keys[:-1], keys[1:])
+    z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))  # 11 segments
+    whole = (_segment_gradient(z), _segment_hessian(z, m.HESSIAN_ORDER))
+    monkeypatch.setattr(m, "CHUNK", 4)  # three chunks of 4, one row of padding
+    hess8 = functools.partial(m._segment_hessian, order=m.HESSIAN_ORDER)
+    chunked = jax.jit(lambda z: (m._by_chunks(m._segment_gradient, z), m._by_chunks(hess8, z)))(z)
+    leaves = jax.tree_util.tree_leaves
+    for got, ref in zip(leaves(chunked), leaves(whole), strict=True):
+        assert got.shape == ref.shape
+        np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13)
