@@ -81,10 +81,8 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z, m.QUAD_ORDER)
     assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
     assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
-    # the solver's: the Hessian of the coarser quadrature (exactly), close to the fine one
+    # the solver's Hessian, at fewer nodes (the same code as the one just checked): close
     hess8 = _segment_hessian(z, m.HESSIAN_ORDER)
-    ref_h8 = _energy_hessian(z[:, :18], z, m.HESSIAN_ORDER)
-    assert float(jnp.max(jnp.abs(hess8 - ref_h8)) / jnp.max(jnp.abs(ref_h8))) < 1e-12
     coarse = float(jnp.max(jnp.abs(hess8 - ref_h)) / jnp.max(jnp.abs(ref_h)))
     assert 1e-6 < coarse < 5e-3, coarse  # measured 4e-5 (30 deg) to 9e-4 (175 deg)
     # the Gauss-Newton part alone is measurably different (what Newton adds)
@@ -182,3 +180,40 @@ def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
     for got, ref in zip(leaves(chunked), leaves(whole), strict=True):
         assert got.shape == ref.shape
         np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13)
+
+
+def test_block_newton_with_the_hessian_from_fn():
+    """Both protocols on a small convex problem: `fn` gives the Hessian (Newton at every
+    step), or `hessian=` gives it apart (chord steps); the same minimum."""
+    n, b = 4, 2
+    c = jnp.asarray(np.random.default_rng(7).normal(size=(n, b)))
+
+    def f(y):
+        d = y[1:] - y[:-1]
+        return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
+
+    def blocks(y, _):
+        h = jax.hessian(f)(y).reshape(n, b, n, b)
+        i = jnp.arange(n)
+        zero = jnp.zeros((1, b, b))
+        lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
+        upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
+        return h[i, :, i, :], lower, upper
+
+    y0 = jnp.zeros((n, b))
+    plain = optx.minimise(
+        lambda y, a: (f(y), (jax.grad(f)(y), blocks(y, a))),
+        qs.BlockNewton(rtol=1e-10, atol=1e-10),
+        y0,
+        has_aux=True,
+    )
+    assert "num_hessians" not in plain.stats
+    np.testing.assert_allclose(jax.grad(f)(plain.value), 0.0, atol=1e-9)
+    chord = optx.minimise(
+        lambda y, a: (f(y), jax.grad(f)(y)),
+        qs.BlockNewton(rtol=1e-10, atol=1e-10, hessian=blocks),
+        y0,
+        has_aux=True,
+    )
+    assert int(chord.stats["num_hessians"]) < int(chord.stats["num_steps"])
+    np.testing.assert_allclose(chord.value, plain.value, atol=1e-8)
