@@ -410,24 +410,33 @@ def _right_end(x: Array) -> Array:
     return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
 
 
-def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array]:
+def _right_jacobian(y_c: Array) -> tuple[Array, Array]:
     """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
 
     `rdot1 = D omega_1` and `rddot1 = D (alpha_1 - C(rdot1))` with `C` the
-    acceleration of `Exp(r)` at `(r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
+    acceleration of `Exp(r)` at `y_c = (r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
     the blocks are `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` from
     `_node_alpha_jacobian`. (Forward mode over `(delta, omega_1, alpha_1)` took 0.9 s
     of the fit's compilation; the `delta` columns serve only `_segment_jacobian`.)
     """
+    delta = y_c[:, 0:3]
     k = _skew(delta)
     c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[:, None, None]
     d = jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
-    y = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)
-    a_v = _node_alpha_jacobian(y)[:, :, 1, :]  # (S, 3, 3): d alpha_k / d r'_l
+    a_v = _node_alpha_jacobian(y_c)[:, :, 1, :]  # (S, 3, 3): d alpha_k / d r'_l
     zero = jnp.zeros_like(d)
     top = jnp.concatenate([d, zero], axis=-1)
     bottom = jnp.concatenate([-d @ a_v @ d, d], axis=-1)
     return d, jnp.concatenate([top, bottom], axis=-2)
+
+
+def _node_values(z: Array, basis: np.ndarray, data: Array) -> tuple[Array, Array]:
+    """The basis in time derivatives `ps` `(S, d, g, m)` (`1/h` per u-derivative) and
+    `y = (r, r', r'')` `(S, g, 3, 3)` at its nodes, from the Hermite data `(S, 8, 3)`."""
+    h = z[:, -1]
+    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]
+    return ps, jnp.einsum("sdgm,sml->sgdl", ps, data)
 
 
 def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
@@ -440,11 +449,8 @@ def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
     alpha_0, bubble_0, bubble_1); the right key's 6 through the right-end data:
     `m_right` `(S, g, 3, 3, 6)`. Also how `(rdot1, rddot1)` enter: `(c4, c5)`.
     """
-    h = z[:, -1]
-    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
-    ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]  # (S, d, g, m)
-    y = jnp.einsum("sdgm,sml->sgdl", ps, data)
-    h3 = h[:, None, None]
+    ps, y = _node_values(z, basis, data)
+    h3 = z[:, -1, None, None]
     left = [ps[..., 1] * h3, ps[..., 2] * h3 * h3, ps[..., 6], ps[..., 7]]
     c = jnp.moveaxis(jnp.stack(left, axis=-1), 1, 2)  # (S, g, d, 4)
 
@@ -489,9 +495,7 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     (rdot1, rddot1), right_vjp = jax.vjp(
         lambda w, a: _right_data(delta, w, a), z[:, 12:15], z[:, 15:18]
     )
-    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
-    ps = jnp.asarray(_basis_at_nodes(), z.dtype)[None] * scale[:, :, None, None]  # (S, d, g, m)
-    y = jnp.einsum("sdgm,sml->sgdl", ps, _hermite_data(z, rdot1, rddot1))
+    ps, y = _node_values(z, _basis_at_nodes(), _hermite_data(z, rdot1, rddot1))
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
@@ -530,7 +534,8 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     h = z[:, -1]
     delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
     rdot1, rddot1 = _right_data(delta, w1, a1)
-    dmat, dright = _right_jacobian(delta, rdot1)
+    y_c = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)  # `_right_jacobian`
+    dmat, dright = _right_jacobian(y_c)
     data = _hermite_data(z, rdot1, rddot1)
     y, c, m_right, (c4, c5) = _node_inputs(z, _basis_at_nodes(order), data, dright)
     ys = y.reshape(*y.shape[:2], 9)
@@ -566,7 +571,6 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     # the r'-block of `_node_alpha_hessian` at (delta, rdot1, 0). (`jax.hessian` of
     # `_right_end` here took 7 s to compile.)
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
-    y_c = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)
     w_c = _node_alpha_hessian(y_c, lam_c)[:, 3:6, 3:6]
     h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
     return hess.at[:, 12:15, 12:15].add(h_rho)
