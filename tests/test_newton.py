@@ -1,6 +1,8 @@
 """The default solver: `BlockNewton` and the exact segment Hessians it is given."""
 
 import functools
+from fractions import Fraction
+from math import factorial
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +14,7 @@ from quatjax import splines as qs
 from quatjax.splines import _minimal as m
 from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import block_matvec
-from quatjax.splines._so3 import coefficient_derivatives, coefficients
+from quatjax.splines._so3 import coefficient_derivatives, coefficient_table, coefficients
 
 from .test_splines import walk
 
@@ -24,6 +26,8 @@ def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
 # jitted once per module, so that the parametrised tests share their compilations
 _alpha_hessian = jax.jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
 _closed_alpha_hessian = jax.jit(m._node_alpha_hessian)
+_alpha_gradient = jax.jit(jax.vmap(jax.grad(lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2))))
+_closed_alpha_gradient = jax.jit(m._node_alpha_gradient)
 _segment_gradient = jax.jit(m._segment_gradient)
 _segment_hessian = jax.jit(m._segment_hessian, static_argnums=1)
 _energy_grad = jax.jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
@@ -48,6 +52,35 @@ def test_node_alpha_hessian_equals_autodiff(dtype, scale):
     ref = _alpha_hessian(y, lam)
     tol = 2e-13 if dtype == jnp.float64 else 2e-5
     assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
+    # and the energy's per-node gradient (with alpha itself) against `jax.grad`
+    weight = jnp.asarray(rng.uniform(0.1, 1.0, size=200), dtype)
+    alpha, grad = _closed_alpha_gradient(y, weight)
+    ref = _alpha_gradient(y, weight)
+    np.testing.assert_allclose(alpha, m._node_alpha(y), rtol=tol, atol=tol)
+    assert float(jnp.max(jnp.abs(grad - ref)) / jnp.max(jnp.abs(ref))) < tol
+
+
+def test_coefficient_table_against_exact_series():
+    """`a, b` and three derivatives each against their Taylor series in exact rationals
+    (60 terms), on both sides of the series threshold (float64: `s = 1`)."""
+    s_values = [1e-6, 0.3, 0.999, 1.0, 1.5, 3.0, 4.0, 10.0, 20.0, 39.0]
+    got = np.stack(coefficient_table(jnp.asarray(s_values), 8), axis=-1)
+
+    def exact(s, j, offset):  # j-th derivative of sum_k (-1)^k s^k / (2k + offset)!
+        s = Fraction(s)
+        terms = (
+            Fraction(
+                (-1) ** (k + j) * factorial(k + j), factorial(k) * factorial(2 * (k + j) + offset)
+            )
+            * s**k
+            for k in range(60)
+        )
+        return float(sum(terms))
+
+    ref = np.asarray([[exact(s, c // 2, 2 + c % 2) for c in range(8)] for s in s_values])
+    err = np.max(np.abs(got - ref) / np.abs(ref), axis=0)
+    # cancellation near the threshold grows with the derivative (the recurrences)
+    np.testing.assert_array_less(err, [1e-13] * 4 + [1e-12] * 2 + [1e-10] * 2)
 
 
 def test_coefficient_derivatives_are_continuous_and_right():

@@ -72,6 +72,7 @@ from ._newton import BlockNewton
 from ._so3 import (
     body_rates,
     coefficient_derivatives,
+    coefficient_table,
     coefficients,
     inverse_coefficient,
     right_jacobian_solve,
@@ -262,6 +263,62 @@ def _node_alpha_jacobian(y: Array) -> Array:
     return jnp.stack([d_r, d_v, d_a], axis=-2)
 
 
+def _dot3(p: list, q: list) -> Array:
+    return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
+
+
+def _cross3(p: list, q: list) -> list:
+    return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+
+def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
+    """`alpha` `(..., 3)` at `y = (r, r', r'')` `(..., 9)` and `d (w |alpha|^2 / 2) / dy`.
+
+    The gradient is `A^T lam` with `lam = w alpha`, `A` the Jacobian of
+    `_node_alpha`: the first derivatives of the invariant form of
+    `_node_alpha_hessian`, `sum_i (dF/du_i) du_i/dy`, without forming `A`
+    (`_node_alpha_jacobian`). Per component, so that every operation has the
+    shape of the nodes (XLA's CPU fusion recomputes a fused producer for each
+    component of a `(..., 3)` array its consumers read): at 999 (9999) segments
+    the energy's gradient took 2.7 (29) ms against 3.6 (39) with the Jacobian, and
+    ~4.1 (54) with this product written on `(..., 3)` arrays (alternating runs).
+    """
+    r = [y[..., k] for k in range(0, 3)]
+    v = [y[..., k] for k in range(3, 6)]
+    acc = [y[..., k] for k in range(6, 9)]
+    s = _dot3(r, r)
+    a, b, a1, b1, a2, b2 = coefficient_table(s, 6)
+    # alpha = J_r(r) r'' + 2 (r . r') (-a' x + b' r x x) + b r' x x, x = r x r' (`body_rates`)
+    x = _cross3(r, v)
+    rx = _cross3(r, x)
+    ddx = _cross3(r, acc)
+    rddx = _cross3(r, ddx)
+    vx = _cross3(v, x)
+    pp = _dot3(r, v)
+    alpha = [
+        acc[k] - a * ddx[k] + b * rddx[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
+        for k in range(3)
+    ]
+    lam = [weight * c for c in alpha]
+    lxr = _cross3(lam, r)
+    ll, qq, vv = _dot3(lam, r), _dot3(r, acc), _dot3(v, v)
+    ta, tv, lv, la = _dot3(acc, lxr), _dot3(v, lxr), _dot3(lam, v), _dot3(lam, acc)
+    c3 = 2.0 * b1 * s + b
+    f_s = -(b1 * s + b) * la - a1 * ta + b1 * ll * qq - 2.0 * a2 * pp * tv
+    f_s = f_s + 2.0 * b2 * ll * pp * pp - (2.0 * b2 * s + 3.0 * b1) * pp * lv + b1 * ll * vv
+    f_l = b * qq + 2.0 * b1 * pp * pp + b * vv
+    f_p = -2.0 * a1 * tv + 4.0 * b1 * ll * pp - c3 * lv
+    f_tv, f_q, f_a = -2.0 * a1 * pp, b * ll, 1.0 - b * s
+    axl, vxl = _cross3(acc, lam), _cross3(v, lam)
+    grad = [
+        2.0 * f_s * r[k] + f_l * lam[k] + f_p * v[k] + f_q * acc[k] - a * axl[k] + f_tv * vxl[k]
+        for k in range(3)
+    ]
+    grad += [f_p * r[k] + f_tv * lxr[k] - c3 * pp * lam[k] + 2.0 * f_q * v[k] for k in range(3)]
+    grad += [f_q * r[k] - a * lxr[k] + f_a * lam[k] for k in range(3)]
+    return jnp.stack(alpha, axis=-1), jnp.stack(grad, axis=-1)
+
+
 def _segment_jacobian(z: Array) -> Array:
     """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule: `(n-1, 36, 22)`.
 
@@ -410,24 +467,67 @@ def _right_end(x: Array) -> Array:
     return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
 
 
-def _right_jacobian(y_c: Array) -> tuple[Array, Array]:
+def _velocity_terms(r: Array, v: Array) -> tuple[Array, Array]:
+    """`d alpha / d r'` `(S, 3, 3)` and the coefficient `c3 = 2 b' s + b` at `(r, r', 0)`.
+
+    At `r'' = 0` the acceleration of `Exp(r)` (`_so3.body_rates`) is quadratic in
+    `r'`: `C(r') = 2 p q + b r' x x` with `x = r x r'`, `p = r . r'`,
+    `q = -a' x + b' r x x`, so `dC / d r' = 2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`,
+    the `r'` block of `_node_alpha_jacobian` without its `r` block (which needs
+    `a''`, `b''`).
+    """
+    s = jnp.sum(r * r, axis=-1)
+    a, b, da, db = coefficients(s)
+    k = _skew(r)
+    x = jnp.cross(r, v)
+    q = -da[:, None] * x + db[:, None] * jnp.cross(r, x)
+    p = jnp.sum(r * v, axis=-1)[:, None, None]
+    d_v = 2.0 * q[:, :, None] * r[:, None, :] + 2.0 * p * (
+        -da[:, None, None] * k + db[:, None, None] * (k @ k)
+    )
+    d_v = d_v + b[:, None, None] * (_skew(v) @ k - _skew(x))
+    return d_v, (2.0 * db * s + b, a, b, da, db)
+
+
+def _velocity_curvature(r: Array, v: Array, lam: Array, coef) -> Array:
+    """`d2 (lam . C) / d r'^2` `(S, 3, 3)` of the quadratic `C(r')` of `_velocity_terms`.
+
+    From the invariant form of `_node_alpha_hessian` with `r'' = 0`:
+    `lam . C = -2 a' P T_v + 2 b' L P^2 - c3 P lam_v + b L V`, so the second
+    derivative is `-2 a' (r w^T + w r^T) + 4 b' L r r^T - c3 (r lam^T + lam r^T) + 2 b L I`
+    with `w = lam x r` (the `r'` block of `_node_alpha_hessian`, which forms all
+    nine features and their products; written out it took 0.3 s less to compile).
+    """
+    c3, _, b, da, db = coef
+    ll = jnp.sum(lam * r, axis=-1)[:, None, None]
+    w = jnp.cross(lam, r)
+
+    def sym(p, q):
+        return p[:, :, None] * q[:, None, :] + q[:, :, None] * p[:, None, :]
+
+    out = -2.0 * da[:, None, None] * sym(r, w) - c3[:, None, None] * sym(r, lam)
+    out = out + 2.0 * db[:, None, None] * ll * sym(r, r)  # 4 b' L r r^T
+    return out + 2.0 * (b[:, None, None] * ll) * jnp.eye(3, dtype=r.dtype)
+
+
+def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, Any]:
     """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
 
     `rdot1 = D omega_1` and `rddot1 = D (alpha_1 - C(rdot1))` with `C` the
-    acceleration of `Exp(r)` at `y_c = (r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
-    the blocks are `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` from
-    `_node_alpha_jacobian`. (Forward mode over `(delta, omega_1, alpha_1)` took 0.9 s
-    of the fit's compilation; the `delta` columns serve only `_segment_jacobian`.)
+    acceleration of `Exp(r)` at `(r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
+    the blocks are `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` (`_velocity_terms`,
+    whose coefficients are returned for `_velocity_curvature`). (Forward mode over
+    `(delta, omega_1, alpha_1)` took 0.9 s of the fit's compilation; the `delta`
+    columns serve only `_segment_jacobian`.)
     """
-    delta = y_c[:, 0:3]
     k = _skew(delta)
     c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[:, None, None]
     d = jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
-    a_v = _node_alpha_jacobian(y_c)[:, :, 1, :]  # (S, 3, 3): d alpha_k / d r'_l
+    a_v, coef = _velocity_terms(delta, rdot1)
     zero = jnp.zeros_like(d)
     top = jnp.concatenate([d, zero], axis=-1)
     bottom = jnp.concatenate([-d @ a_v @ d, d], axis=-1)
-    return d, jnp.concatenate([top, bottom], axis=-2)
+    return d, jnp.concatenate([top, bottom], axis=-2), coef
 
 
 def _node_values(z: Array, basis: np.ndarray, data: Array) -> tuple[Array, Array]:
@@ -437,35 +537,6 @@ def _node_values(z: Array, basis: np.ndarray, data: Array) -> tuple[Array, Array
     scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
     ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]
     return ps, jnp.einsum("sdgm,sml->sgdl", ps, data)
-
-
-def _node_inputs(z: Array, basis: np.ndarray, data: Array, dright: Array):
-    """At the nodes of `basis`: `y = (r, r', r'')` `(S, g, 3, 3)` and `dy / d unknowns`.
-
-    `dright` `(S, 6, 6)`: `d (rdot1, rddot1) / d (omega_1, alpha_1)` (`_right_jacobian`).
-
-    The left key's 12 unknowns enter `y_d` as `c[..., d, p] * I_3` (`c`: `(S, g, 3, 4)`,
-    one coefficient per derivative order `d` and unknown group `p` = omega_0,
-    alpha_0, bubble_0, bubble_1); the right key's 6 through the right-end data:
-    `m_right` `(S, g, 3, 3, 6)`. Also how `(rdot1, rddot1)` enter: `(c4, c5)`.
-    """
-    ps, y = _node_values(z, basis, data)
-    h3 = z[:, -1, None, None]
-    left = [ps[..., 1] * h3, ps[..., 2] * h3 * h3, ps[..., 6], ps[..., 7]]
-    c = jnp.moveaxis(jnp.stack(left, axis=-1), 1, 2)  # (S, g, d, 4)
-
-    def times(cc, mat):  # (S, d, g), (S, 3, 3) -> (S, g, d, 3, 3)
-        return jnp.einsum("sdg,slk->sgdlk", cc, mat)
-
-    c4, c5 = ps[..., 4] * h3, ps[..., 5] * h3 * h3  # how rdot1, rddot1 enter y
-    m_right = jnp.concatenate(
-        [
-            times(c4, dright[:, 0:3, 0:3]) + times(c5, dright[:, 3:6, 0:3]),
-            times(c5, dright[:, 3:6, 3:6]),
-        ],
-        axis=-1,
-    )
-    return y, c, m_right, (c4, c5)
 
 
 def _hermite_data(z: Array, rdot1: Array, rddot1: Array) -> Array:
@@ -497,10 +568,9 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     )
     ps, y = _node_values(z, _basis_at_nodes(), _hermite_data(z, rdot1, rddot1))
     ys = y.reshape(*y.shape[:2], 9)
-    alpha = _node_alpha(ys)  # (S, g, 3)
-    jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
     sw2 = hh * weights[None, :]  # s_g^2
-    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, sw2[..., None] * alpha).reshape(y.shape)
+    alpha, grad_y = _node_alpha_gradient(ys, sw2)
+    grad_y = grad_y.reshape(y.shape)
     gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
     g_w1, g_a1 = right_vjp((hh * gd[:, 4], hh * hh * gd[:, 5]))
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
@@ -508,53 +578,74 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     return res, jnp.concatenate(grad, axis=-1)
 
 
+# The Hermite data that the unknowns enter (`_hermite_data`), in the order of the unknowns:
+# h omega_0, h^2 alpha_0, the bubbles, then h rdot1 and h^2 rddot1 (the right key's).
+_UNKNOWN_DATA = (1, 2, 6, 7, 4, 5)
+
+
+@functools.cache
+def _basis_products(order: int) -> np.ndarray:
+    """`phi_m^(d)(u_g) phi_n^(e)(u_g)` `(order, 3, 3, 6, 6)` (`g, d, e, m, n`), over
+    `_UNKNOWN_DATA`."""
+    b = _basis_at_nodes(order)[:, :, _UNKNOWN_DATA]  # (d, g, m)
+    return np.einsum("dgm,egn->gdemn", b, b)
+
+
 def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
     unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes.
 
-    With `y_g = (r, r', r'')` at node `g`, linear in the unknowns except through the
-    right-end data `rho = _right_end(delta, omega_1, alpha_1)`, and
-    `M_g = d y_g / d unknowns`:
-    `dE = sum_g M_g^T A_g^T l_g` and
-    `d2E = sum_g M_g^T (s_g^2 A_g^T A_g + W_g) M_g + sum_i mu_i d2 rho_i`, where
-    `A_g = d alpha / d y` at `y_g`, `l_g = s_g^2 alpha_g` (`s_g^2 = h w_g`), `W_g`
-    the Hessian of `l_g . alpha(y)` (`_node_alpha_hessian`) and `mu = dE / d rho`.
-    `s_g^2 A^T A + W` is formed per node and contracted once; the Gauss-Newton part
-    `J^T J` apart (a `(36, 18)` Jacobian, then its square) is ~14k more
-    multiply-adds per segment (the time difference was within this machine's noise).
+    With `y_g = (r, r', r'')` at node `g`, linear in the 6 Hermite data `D` of the
+    unknowns (`y_g = P_g D`, `P_g = phi^(d)(u_g) h^-d x I_3`), and `D` linear in the
+    unknowns except through the right-end data `rho = _right_end(delta, omega_1,
+    alpha_1)`:
+    `d2E/dD2 = sum_g P_g^T (s_g^2 A_g^T A_g + W_g) P_g`, where `A_g = d alpha / d y`
+    at `y_g`, `s_g^2 = h w_g`, `W_g` the Hessian of `l_g . alpha(y)` with
+    `l_g = s_g^2 alpha_g` (`_node_alpha_hessian`); then `T^T (d2E/dD2) T` with
+    `T = dD / d unknowns` (diagonal `h`, `h^2`, 1 on the left key's, `h`, `h^2`
+    times `_right_jacobian` on the right key's), plus `sum_i mu_i d2 rho_i`,
+    `mu = dE / d rho`. Since `P_g` is a Kronecker product with constant basis
+    values, the sum over nodes is one matrix product of the scaled node
+    curvatures `(S x 9, order x 9)` with the constant `_basis_products`
+    `(order x 9, 36)`: 999 segments at 8 nodes, alternating runs, ~12 ms against
+    ~23 for the per-node products with the unknowns' `M_g` (Kronecker on the left
+    key's, dense on the right's), which themselves had been 44-47 against 60 ms
+    with a dense `M_g`.
 
     The solver's Newton steps take it at `HESSIAN_ORDER` = 8 nodes, the energy and
     its gradient at `QUAD_ORDER` = 12: the Hessian differs from the 12-node one by
     4e-5 (30-degree steps) to 9e-4 (175 degrees, relative), which changes the
     result not at all (the gradient defines the optimum) and the step counts little
     (12 walks of 10-1000 keys: 91 Newton steps against 82, the same 4 at 10-60
-    degrees), and costs 29-31 ms against 40 at 999 segments (the gradient included).
+    degrees).
     """
     _, weights = gauss_legendre(order, z.dtype)
+    s_count = z.shape[0]
     h = z[:, -1]
+    hh = h[:, None]
     delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
     rdot1, rddot1 = _right_data(delta, w1, a1)
-    y_c = jnp.concatenate([delta, rdot1, jnp.zeros_like(delta)], axis=-1)  # `_right_jacobian`
-    dmat, dright = _right_jacobian(y_c)
-    data = _hermite_data(z, rdot1, rddot1)
-    y, c, m_right, (c4, c5) = _node_inputs(z, _basis_at_nodes(order), data, dright)
-    ys = y.reshape(*y.shape[:2], 9)
+    dmat, dright, coef_c = _right_jacobian(delta, rdot1)
+    ps, y = _node_values(z, _basis_at_nodes(order), _hermite_data(z, rdot1, rddot1))
+    ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
-    jac_y = _node_alpha_jacobian(ys).reshape(*ys.shape[:2], 3, 9)
-    sw2 = h[:, None] * weights[None, :]  # s_g^2
+    jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
+    sw2 = hh * weights[None, :]  # s_g^2
     lam = sw2[..., None] * alpha  # dE / d alpha_g
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
-    curv = (curv + _node_alpha_hessian(ys, lam)).reshape(*y.shape, 3, 3)  # (S, g, d, l, e, k)
-    # M^T C M with the left block of M Kronecker (`c x I_3`): half the multiply-adds of
-    # the dense (S, g, 9, 18) product and no dense M in memory. The whole function at
-    # 999 segments, back to back: 44-47 ms against 60 with the dense M (einsum,
-    # matmul and broadcast forms of the dense product had all measured the same).
-    t1 = jnp.einsum("sgdp,sgdlek->sgplek", c, curv)  # (S, g, 4, 3, 3, 3)
-    h_ll = jnp.einsum("sgplek,sgeq->splqk", t1, c).reshape(-1, 12, 12)
-    h_lr = jnp.einsum("sgplek,sgekr->splr", t1, m_right).reshape(-1, 12, 6)
-    cm_r = jnp.einsum("sgdlek,sgekr->sgdlr", curv, m_right)
-    h_rr = jnp.einsum("sgdlq,sgdlr->sqr", m_right, cm_r)
+    curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9)
+    per_order = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # h^-d
+    sc = jnp.repeat(per_order, 3, axis=-1)  # (S, 9)
+    curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
+    products = jnp.asarray(_basis_products(order), z.dtype)
+    hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
+    # to the unknowns
+    t_left = jnp.repeat(jnp.stack([h, h * h, jnp.ones_like(h), jnp.ones_like(h)], -1), 3, -1)
+    t_right = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None] * dright  # (S, 6, 6)
+    h_ll = hd[:, :12, :12] * t_left[:, :, None] * t_left[:, None, :]
+    h_lr = t_left[:, :, None] * (hd[:, :12, 12:] @ t_right)
+    h_rr = jnp.swapaxes(t_right, -1, -2) @ hd[:, 12:, 12:] @ t_right
     hess = jnp.concatenate(
         [
             jnp.concatenate([h_ll, h_lr], axis=-1),
@@ -562,16 +653,15 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
         ],
         axis=-2,
     )
-    mu = jnp.concatenate(
-        [jnp.einsum("sdg,sgdl->sl", c4, grad_y), jnp.einsum("sdg,sgdl->sl", c5, grad_y)], -1
-    )
+    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    mu = jnp.concatenate([hh * gd[:, 4], hh * hh * gd[:, 5]], axis=-1)
     # mu . rho: rdot1 = D omega_1 with D = J_r(delta)^-1 is linear, and rddot1 =
     # D (alpha_1 - C(rdot1, rdot1)) with C quadratic in rdot1 (`_right_data`), so only
     # the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
-    # the r'-block of `_node_alpha_hessian` at (delta, rdot1, 0). (`jax.hessian` of
-    # `_right_end` here took 7 s to compile.)
+    # `_velocity_curvature` at (delta, rdot1, 0). (`jax.hessian` of `_right_end` here
+    # took 7 s to compile.)
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
-    w_c = _node_alpha_hessian(y_c, lam_c)[:, 3:6, 3:6]
+    w_c = _velocity_curvature(delta, rdot1, lam_c, coef_c)
     h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
     return hess.at[:, 12:15, 12:15].add(h_rho)
 

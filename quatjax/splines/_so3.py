@@ -28,11 +28,12 @@ from __future__ import annotations
 from fractions import Fraction
 from math import factorial
 
-import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
-_TERMS = 8
+_TERMS = 8  # Taylor terms of each coefficient below the threshold
+_COUNT = 8  # a, b and their first three derivatives
 _BERNOULLI = [
     Fraction(1, 6),
     Fraction(-1, 30),
@@ -44,12 +45,24 @@ _BERNOULLI = [
     Fraction(-3617, 510),
     Fraction(43867, 798),
 ]
-# Taylor coefficients in s (exact rationals, then floats)
-_A = [float(Fraction((-1) ** k, factorial(2 * k + 2))) for k in range(_TERMS + 1)]
-_B = [float(Fraction((-1) ** k, factorial(2 * k + 3))) for k in range(_TERMS + 1)]
-_AS = [(k + 1) * _A[k + 1] for k in range(_TERMS)]
-_BS = [(k + 1) * _B[k + 1] for k in range(_TERMS)]
 _C = [float(-((-1) ** n) * _BERNOULLI[n - 1] / factorial(2 * n)) for n in range(1, _TERMS + 1)]
+
+
+def _series_matrix() -> np.ndarray:
+    """`(_TERMS, _COUNT)`: column `2 j` (`2 j + 1`) holds the Taylor coefficients in `s`
+    of the `j`-th derivative of `a` (`b`), exact rationals rounded once."""
+    a = [Fraction((-1) ** k, factorial(2 * k + 2)) for k in range(_TERMS + 3)]
+    b = [Fraction((-1) ** k, factorial(2 * k + 3)) for k in range(_TERMS + 3)]
+    out = np.zeros((_TERMS, _COUNT))
+    for j in range(_COUNT // 2):
+        for k in range(_TERMS):
+            rising = factorial(k + j) // factorial(k)  # (k + 1) ... (k + j)
+            out[k, 2 * j] = float(rising * a[k + j])
+            out[k, 2 * j + 1] = float(rising * b[k + j])
+    return out
+
+
+_SERIES = _series_matrix()
 
 
 def _horner(coef: list[float], s: Array) -> Array:
@@ -68,37 +81,53 @@ def _split(s: Array) -> tuple[Array, Array, Array]:
     return small, s_series, theta
 
 
+def coefficient_table(s: Array, count: int = 4) -> tuple[Array, ...]:
+    """The first `count` of `(a, b, a', b', a'', b'', a''', b''')` at `s`.
+
+    Below the threshold the Taylor series: the powers `1, s, ..., s^7` weighted by
+    a constant table of each function's coefficients. Above it the closed forms,
+    the derivatives by the recurrences that differentiating `s a = 1 - cos theta`,
+    `s b = 1 - g` and `2 s g' = cos theta - g` (`g = sin theta / theta`,
+    `d cos theta / ds = -g / 2`) gives:
+
+        a^(j) = (g^(j-1) / 2 - j a^(j-1)) / s,    b^(j) = -(g^(j) + j b^(j-1)) / s,
+        g^(j) = -(g^(j-2) / 2 + (2 j - 1) g^(j-1)) / (2 s)   (j >= 2).
+
+    Each step loses about a digit to cancellation near the threshold, as the
+    derivatives of the closed forms did (float64 at `s = 1`: `a''` 3e-14, `b''`
+    2e-13, `a'''` 2e-12, `b'''` 2e-11 relative; the third derivatives serve only
+    the Newton Hessian). This replaced Horner's rule per coefficient and nested
+    `jax.jvp` for the derivatives: half the operations of the lowered solver, and
+    fits compiled 1.2-1.7 s quicker (8.3-9.3 s -> 7.0-7.5 s, with the closed-form
+    right-end terms of `_minimal`).
+    """
+    small, ss, th = _split(s)
+    powers = [jnp.ones_like(ss), ss]
+    for _ in range(_TERMS - 2):
+        powers.append(powers[-1] * ss)
+    series = [
+        sum(float(m) * p for m, p in zip(col, powers, strict=True)) for col in _SERIES[:, :count].T
+    ]
+    t2 = th * th
+    cs, g = jnp.cos(th), jnp.sin(th) / th
+    a, b = (1.0 - cs) / t2, (1.0 - g) / t2
+    g1 = (cs - g) / (2.0 * t2)
+    closed = [a, b, (0.5 * g - a) / t2, -(g1 + b) / t2]
+    gs = [g, g1]
+    for j in range(2, count // 2):
+        gs.append(-(0.5 * gs[-2] + (2 * j - 1) * gs[-1]) / (2.0 * t2))
+        closed += [(0.5 * gs[-2] - j * closed[-2]) / t2, -(gs[-1] + j * closed[-1]) / t2]
+    return tuple(jnp.where(small, p, q) for p, q in zip(series, closed[:count], strict=True))
+
+
 def coefficients(s: Array) -> tuple[Array, Array, Array, Array]:
     """`a(s), b(s), a'(s), b'(s)` of the right Jacobian (module docstring)."""
-    small, ss, th = _split(s)
-    sn, cs = jnp.sin(th), jnp.cos(th)
-    t2 = th * th
-    a = jnp.where(small, _horner(_A[:_TERMS], ss), (1.0 - cs) / t2)
-    b = jnp.where(small, _horner(_B[:_TERMS], ss), (th - sn) / (th * t2))
-    # a'(s) = (theta sin - 2 (1 - cos)) / (2 theta^4)
-    # b'(s) = ((1 - cos) theta - 3 (theta - sin)) / (2 theta^5)
-    da = jnp.where(small, _horner(_AS, ss), (th * sn - 2.0 * (1.0 - cs)) / (2.0 * t2 * t2))
-    db = jnp.where(
-        small, _horner(_BS, ss), ((1.0 - cs) * th - 3.0 * (th - sn)) / (2.0 * t2 * t2 * th)
-    )
-    return a, b, da, db
+    return coefficient_table(s, 4)
 
 
 def coefficient_derivatives(s: Array) -> tuple[Array, Array, Array, Array]:
-    """Second and third derivatives of `a(s)` and `b(s)`: `(a2, b2, a3, b3)`.
-
-    Forward mode through `coefficients` (series and closed form alike).
-    """
-
-    def first(x):
-        return coefficients(x)[2:]
-
-    def second(x):
-        return jax.jvp(first, (x,), (jnp.ones_like(x),))[1]
-
-    a2, b2 = second(s)
-    a3, b3 = jax.jvp(second, (s,), (jnp.ones_like(s),))[1]
-    return a2, b2, a3, b3
+    """Second and third derivatives of `a(s)` and `b(s)`: `(a2, b2, a3, b3)`."""
+    return coefficient_table(s, 8)[4:]
 
 
 def inverse_coefficient(s: Array) -> Array:
