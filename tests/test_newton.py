@@ -12,8 +12,9 @@ import pytest
 
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
+from quatjax.splines._banded import block_thomas
 from quatjax.splines._classic import _key_tangents
-from quatjax.splines._newton import block_matvec
+from quatjax.splines._newton import _step_model_change, block_matvec
 from quatjax.splines._so3 import coefficient_derivatives, coefficient_table, coefficients
 
 from .test_splines import walk
@@ -140,6 +141,21 @@ def test_block_matvec_is_the_dense_product():
     np.testing.assert_allclose(
         block_matvec((diag, lower, upper), jnp.asarray(v)).reshape(-1), dense @ v.reshape(-1)
     )
+    # the model change that `BlockNewton` takes from a solved step, without H: on an
+    # indefinite symmetric H, damped and undamped
+    sym = dense + dense.T
+    hess = tuple(
+        jnp.asarray(np.stack([sym[i * b : i * b + b, (i + k) * b : (i + k + 1) * b] for i in rows]))
+        for k, rows in ((0, range(n)), (-1, range(1, n)), (1, range(n - 1)))
+    )
+    zero = jnp.zeros((1, b, b))
+    hess = (hess[0], jnp.concatenate([zero, hess[1]]), jnp.concatenate([hess[2], zero]))
+    g = jnp.asarray(rng.normal(size=(n, b)))
+    for damping in (0.0, 0.5):
+        d = hess[0] + damping * jnp.eye(b)
+        step = -block_thomas(d, hess[1], hess[2], g)
+        model = jnp.sum(g * step) + 0.5 * jnp.sum(step * block_matvec(hess, step))
+        np.testing.assert_allclose(_step_model_change(g, step, damping), model, rtol=1e-12)
 
 
 @pytest.mark.parametrize("step", [60, 175])

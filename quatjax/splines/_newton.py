@@ -58,9 +58,17 @@ def block_matvec(blocks: tuple[Array, Array, Array], v: Array) -> Array:
     return out.at[:-1].add(jnp.einsum("nij,nj->ni", upper[:-1], v[1:]))
 
 
-def _model_change(grad: Array, hessian: tuple[Array, Array, Array], d: Array) -> Array:
-    """The quadratic model's change of `f` along `d`: `g . d + d . H d / 2`."""
-    return jnp.sum(grad * d) + 0.5 * jnp.sum(d * block_matvec(hessian, d))
+def _step_model_change(grad: Array, step: Array, damping: Array) -> Array:
+    """The quadratic model's change of `f`, `grad . step + step . H step / 2`, along a
+    step solved from `(H + damping I) step = -grad`.
+
+    Then `step . H step = -grad . step - damping |step|^2`, so the change is
+    `(grad . step - damping |step|^2) / 2` without reading `H`: two products with
+    the Hessian per step (memory-bound, ~3 ms each at 10^4 keys x 12 unknowns)
+    saved. Exact up to the solve's rounding, for the kept factorisation of a chord
+    step too (`H` the kept Hessian, `damping` the one it was factored with).
+    """
+    return 0.5 * (jnp.sum(grad * step) - damping * jnp.sum(step * step))
 
 
 class _State(eqx.Module):
@@ -72,6 +80,7 @@ class _State(eqx.Module):
     factors: tuple[Array, Array]  # block_factor of hessian + factor_damping I (chord steps)
     factor_damping: Float[Array, ""]
     damping: Float[Array, ""]
+    predicted: Float[Array, ""]  # the model's change of f along y_eval - y
     terminate: Bool[Array, ""]
     result: optx.RESULTS
     num_accepted_steps: Int[Array, ""]
@@ -153,6 +162,7 @@ class BlockNewton(optx.AbstractMinimiser):
             factors=factors,
             factor_damping=jnp.asarray(self.initial_damping, y.dtype),
             damping=jnp.asarray(self.initial_damping, y.dtype),
+            predicted=jnp.zeros((), y.dtype),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             num_accepted_steps=jnp.array(0),
@@ -168,7 +178,7 @@ class BlockNewton(optx.AbstractMinimiser):
         else:
             f_eval, grad_eval = fn(state.y_eval, args)
         diff = state.y_eval - y
-        predicted = _model_change(state.grad, state.hessian, diff)
+        predicted = state.predicted  # the model's change along `diff`, from the last step
         actual = f_eval - state.f
         noise = self.rounding * jnp.finfo(y.dtype).eps * jnp.abs(state.f)
         descends = predicted < 0
@@ -226,7 +236,7 @@ class BlockNewton(optx.AbstractMinimiser):
         # enough to be Newton's, and its predicted change below tolerance. The second
         # test ends the solve one evaluation earlier; `postprocess` then returns
         # `y + step`, which is closer still (Newton converges quadratically).
-        predicted_next = _model_change(grad_new, hessian_new, step)
+        predicted_next = _step_model_change(grad_new, step, factor_damping)
         # (the damping the step was solved with: a kept factorisation's may be larger)
         undamped = jnp.maximum(damping, factor_damping) <= self.initial_damping
         newton = accept & undamped & jnp.all(jnp.isfinite(step))
@@ -245,6 +255,7 @@ class BlockNewton(optx.AbstractMinimiser):
             factors=factors,
             factor_damping=factor_damping,
             damping=damping,
+            predicted=predicted_next,
             terminate=terminate,
             result=optx.RESULTS.successful,
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
