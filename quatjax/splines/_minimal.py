@@ -551,13 +551,15 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     """Residuals `(S, 36)` and the gradient `(S, 18)` of each segment's energy
     `E = |res|^2 / 2` in its 18 unknowns (`z[:, :18]`).
 
-    `dE / d y_g = A_g^T l_g` at every node (`_segment_hessian`), back to the 8 data of
-    the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h` per
-    u-derivative), then to the unknowns: the left key's directly (`h`, `h^2`, 1),
-    the right key's through the vector-Jacobian product of `_right_data`. 3.9 ms at
-    999 segments against 5.6 with the right end's Jacobian `(6, 9)` by forward mode and
-    the per-node `dy / d unknowns` of the Hessian (alternating runs); reverse mode
-    through `_node_alpha` instead of `_node_alpha_jacobian`: 4.4 ms.
+    `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the 8
+    data of the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h`
+    per u-derivative), then to the unknowns: the left key's directly (`h`, `h^2`,
+    1), the right key's through the vector-Jacobian product of `_right_data`. At
+    999 segments (alternating runs): 3.9 ms against 5.6 with the right end's
+    Jacobian `(6, 9)` by forward mode and the per-node `dy / d unknowns` of the
+    Hessian; reverse mode through `_node_alpha` instead of the node Jacobian: 4.4
+    ms; then 2.7 against 3.6 ms with `_node_alpha_gradient` in place of the node
+    Jacobian `_node_alpha_jacobian` and its product with `l_g`.
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     h = z[:, -1]

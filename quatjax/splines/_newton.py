@@ -124,7 +124,7 @@ class BlockNewton(optx.AbstractMinimiser):
       member, the members decide together: all evaluate it when any needs it.
       `stats["num_hessians"]` counts the evaluations.
     - `reuse`: the contraction that keeps the Hessian (0: never keep it). On the
-      spline energy at 1000 keys a Hessian costs ~7x a gradient; 0.1 took 116
+      spline energy at 1000 keys a Hessian costs ~5x a gradient; 0.1 took 116
       steps with 58 Hessians over the 12 walks of the fit's default solver
       (0.05: 113 / 62, 0.2: 135 / 64, Newton throughout: 91 / 91), 46 Hessians
       once rejected steps stopped evaluating one.
