@@ -158,6 +158,25 @@ def test_block_matvec_is_the_dense_product():
         np.testing.assert_allclose(_step_model_change(g, step, damping), model, rtol=1e-12)
 
 
+@pytest.mark.parametrize("b", [3, 4])  # 3: pivots inverted by the adjugate
+def test_block_thomas_equals_the_dense_solve(b):
+    rng = np.random.default_rng(b)
+    n = 6
+    blocks = [rng.normal(size=(n, b, b)) for _ in range(3)]
+    blocks[0] += 4.0 * b * np.eye(b)  # diagonally dominant, as the warm start's system
+    blocks[1][0], blocks[2][-1] = 0.0, 0.0
+    dense = np.zeros((n * b, n * b))
+    for i in range(n):
+        dense[i * b : i * b + b, i * b : i * b + b] = blocks[0][i]
+        if i > 0:
+            dense[i * b : i * b + b, (i - 1) * b : i * b] = blocks[1][i]
+        if i < n - 1:
+            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = blocks[2][i]
+    rhs = rng.normal(size=(n, b))
+    got = block_thomas(*(jnp.asarray(m) for m in blocks), jnp.asarray(rhs))
+    np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
+
+
 @pytest.mark.parametrize("step", [60, 175])
 def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     times, keys = walk(N_KEYS, step, seed=12)

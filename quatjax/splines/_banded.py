@@ -38,6 +38,21 @@ def _probe_blocks(mv, n: int, b: int, dtype):
     return swap(diag), lower, upper
 
 
+def _inverse(m: Array) -> Array:
+    """`m^-1` of one `(b, b)` pivot: by the adjugate for `b = 3`, else LAPACK's `inv`.
+
+    With rows `m_0, m_1, m_2`, the inverse has the columns `m_1 x m_2`, `m_2 x m_0`,
+    `m_0 x m_1` over `det = m_0 . (m_1 x m_2)`: a few fused products where the
+    LAPACK call is a factorisation and four triangular solves (the 3 x 3 warm start
+    of the spline fit, `_minimal._flat_start`: ~20 -> 8-13 ms at 10^4 keys). No
+    pivoting: meant for the well-conditioned pivots of diagonally dominant systems.
+    """
+    if m.shape[-1] != 3:
+        return jnp.linalg.inv(m)
+    cols = [jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])]
+    return jnp.stack(cols, axis=-1) / jnp.dot(m[0], cols[0])
+
+
 def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]:
     """Block Thomas elimination of `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`, for `block_solve`.
 
@@ -49,7 +64,7 @@ def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]
 
     def forward(c_prev, blocks):
         dj, lj, uj = blocks
-        m_inv = jnp.linalg.inv(dj - lj @ c_prev)
+        m_inv = _inverse(dj - lj @ c_prev)
         c = m_inv @ uj
         return c, (c, m_inv)
 
