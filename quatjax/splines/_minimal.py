@@ -400,7 +400,10 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     a polynomial in `u` whose coefficients `a, b, a', b'` depend on `s` only; so
     the Hessian is `G^T (d2F/du2) G + sum_i (dF/du_i) d2u_i` with `G = du/dy` and
     constant feature Hessians. Equal to `jax.hessian` to 3e-14 (relative); 27 ms
-    for 12k nodes against 58 ms, and no autodiff of the series to compile.
+    for 12k nodes against 58 ms, and no autodiff of the series to compile. (Written
+    per component, skipping the zeros of `G` and `d2F/du2`, it ran 2.5-2.8x faster
+    alone, but fits compiled 1-3 s slower, one fusion of it all, and ran no faster at
+    1000 keys: rejected.)
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)
