@@ -116,12 +116,30 @@ def bench_sampling(repeat: int):
     return rows
 
 
+def interleaved_times(fns: dict, repeat: int, block: int = 3) -> tuple[dict, dict]:
+    """Median seconds of each callable over `repeat` rounds, and the per-round times.
+
+    Each round calls every callable `block` times in turn and keeps the last call
+    (steady state, as `timeit` sees it: the first call after the other library's
+    finds its temporaries evicted from the caches); the rounds alternate, so that the
+    slow phases of a shared machine do not favour either library.
+    """
+    out = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            for _ in range(block):
+                t0 = time.perf_counter()
+                fn()
+                elapsed = time.perf_counter() - t0
+            out[k].append(elapsed)
+    return {k: statistics.median(v) for k, v in out.items()}, out
+
+
 def bench_fit(sizes, repeat: int):
     rows = []
     for n in sizes:
         times, keys = walk(n, 60, seed=n)
         rot = Rotation.from_quat(keys, scalar_first=True)
-        t_scipy = median_time(lambda: RotationSpline(times, rot), repeat)
 
         def fit_stats(t, k):
             c = qs.fit_minimal_acceleration(t, k)
@@ -132,8 +150,15 @@ def bench_fit(sizes, repeat: int):
         t0 = time.perf_counter()
         compiled = fit.lower(tj, kj).compile()
         t_compile = time.perf_counter() - t0
-        reps = repeat if n <= 1000 else 3
-        t_fit = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), reps)
+        medians, rounds = interleaved_times(
+            {
+                "quatjax": lambda: jax.block_until_ready(compiled(tj, kj)),
+                "scipy": lambda: RotationSpline(times, rot),
+            },
+            repeat if n <= 1000 else 3,
+        )
+        t_fit, t_scipy = medians["quatjax"], medians["scipy"]
+        ratios = [a / b for a, b in zip(rounds["quatjax"], rounds["scipy"], strict=True)]
         _, steps, hessians = compiled(tj, kj)
         rows.append(
             {
@@ -141,7 +166,7 @@ def bench_fit(sizes, repeat: int):
                 "quatjax_ms": t_fit * 1e3,
                 "compile_s": t_compile,
                 "scipy_ms": t_scipy * 1e3,
-                "ratio": t_fit / t_scipy,
+                "ratio": statistics.median(ratios),  # of the rounds' ratios
                 "steps": int(steps),
                 "hessians": int(hessians),
             }
@@ -297,7 +322,11 @@ def markdown(results) -> str:
         "Sampling 10^5 times on a 100-key curve (jitted; SciPy `RotationSpline.__call__`):\n"
     )
     out.append(sampling_table(results["sampling"]))
-    out.append("\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`):\n")
+    out.append(
+        "\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`; in "
+        "alternating rounds of three calls per library, the last one timed: medians of 9 "
+        "rounds, 3 at 10^4 keys, and the median of the rounds' ratios):\n"
+    )
     out.append(
         "| keys | quatjax fit (ms) | solver steps (Hessians) | compile (s) | SciPy (ms) "
         "| quatjax / SciPy |\n"
@@ -346,7 +375,7 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"{jax.devices()[0].platform}",
         "sampling": bench_sampling(repeat=15),
-        "fit": bench_fit(sizes, repeat=5),
+        "fit": bench_fit(sizes, repeat=9),
         "batch": bench_batch(100 if args.quick else 1000, 20),
         "energy": bench_energy(),
         "mocap": bench_mocap(),
