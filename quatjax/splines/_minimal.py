@@ -470,8 +470,9 @@ def _right_end(x: Array) -> Array:
     return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
 
 
-def _velocity_terms(r: Array, v: Array) -> tuple[Array, Array]:
-    """`d alpha / d r'` `(S, 3, 3)` and the coefficient `c3 = 2 b' s + b` at `(r, r', 0)`.
+def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
+    """`d alpha / d r'` `(S, 3, 3)` at `(r, r', 0)`, and `(c3, a, b, a', b')` at `s = r.r`
+    (`c3 = 2 b' s + b`) for `_velocity_curvature`.
 
     At `r'' = 0` the acceleration of `Exp(r)` (`_so3.body_rates`) is quadratic in
     `r'`: `C(r') = 2 p q + b r' x x` with `x = r x r'`, `p = r . r'`,
@@ -492,14 +493,15 @@ def _velocity_terms(r: Array, v: Array) -> tuple[Array, Array]:
     return d_v, (2.0 * db * s + b, a, b, da, db)
 
 
-def _velocity_curvature(r: Array, v: Array, lam: Array, coef) -> Array:
+def _velocity_curvature(r: Array, lam: Array, coef: tuple[Array, ...]) -> Array:
     """`d2 (lam . C) / d r'^2` `(S, 3, 3)` of the quadratic `C(r')` of `_velocity_terms`.
 
     From the invariant form of `_node_alpha_hessian` with `r'' = 0`:
     `lam . C = -2 a' P T_v + 2 b' L P^2 - c3 P lam_v + b L V`, so the second
     derivative is `-2 a' (r w^T + w r^T) + 4 b' L r r^T - c3 (r lam^T + lam r^T) + 2 b L I`
-    with `w = lam x r` (the `r'` block of `_node_alpha_hessian`, which forms all
-    nine features and their products; written out it took 0.3 s less to compile).
+    with `w = lam x r`, whatever `r'` (the `r'` block of `_node_alpha_hessian`, which
+    forms all nine features and their products: with it and the node Jacobian in
+    `_velocity_terms`, the segment Hessian took 2.6 s to compile, 1.85 s with these).
     """
     c3, _, b, da, db = coef
     ll = jnp.sum(lam * r, axis=-1)[:, None, None]
@@ -513,7 +515,7 @@ def _velocity_curvature(r: Array, v: Array, lam: Array, coef) -> Array:
     return out + 2.0 * (b[:, None, None] * ll) * jnp.eye(3, dtype=r.dtype)
 
 
-def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, Any]:
+def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, tuple[Array, ...]]:
     """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
 
     `rdot1 = D omega_1` and `rddot1 = D (alpha_1 - C(rdot1))` with `C` the
@@ -666,7 +668,7 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     # `_velocity_curvature` at (delta, rdot1, 0). (`jax.hessian` of `_right_end` here
     # took 7 s to compile.)
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
-    w_c = _velocity_curvature(delta, rdot1, lam_c, coef_c)
+    w_c = _velocity_curvature(delta, lam_c, coef_c)
     h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
     return hess.at[:, 12:15, 12:15].add(h_rho)
 

@@ -82,7 +82,7 @@ def _split(s: Array) -> tuple[Array, Array, Array]:
 
 
 def coefficient_table(s: Array, count: int = 4) -> tuple[Array, ...]:
-    """The first `count` of `(a, b, a', b', a'', b'', a''', b''')` at `s`.
+    """The first `count` (4, 6 or 8) of `(a, b, a', b', a'', b'', a''', b''')` at `s`.
 
     Below the threshold the Taylor series: the powers `1, s, ..., s^7` weighted by
     a constant table of each function's coefficients. Above it the closed forms,
