@@ -206,12 +206,26 @@ def _node_alpha(y: Array) -> Array:
     return body_rates(y[..., 0:3], y[..., 3:6], y[..., 6:9])[1]
 
 
+def _per_order(h: Array) -> Array:
+    """`h^-d` `(S, 3)` for the u-derivatives `d = 0, 1, 2`: time derivatives of a segment."""
+    return jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)
+
+
 def _skew(w: Array) -> Array:
     """`[w]x` `(..., 3, 3)`: `[w]x v = w x v`."""
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     zero = jnp.zeros_like(x)
     rows = [[zero, -z, y], [z, zero, -x], [-y, x, zero]]
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def _velocity_jacobian(r, v, k, kk, x, p, b, da, db) -> Array:
+    """`d alpha / d r'` `(..., 3, 3)`: `2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`
+    with `K = [r]x`, `kk = K^2`, `x = r x r'`, `p = r . r'`, `q = -a' x + b' r x x`
+    (`_node_alpha_jacobian`); `p`, `b`, `da`, `db` shaped `(..., 1, 1)`."""
+    q = -da[..., 0] * x + db[..., 0] * jnp.cross(r, x)
+    d_v = 2.0 * q[..., :, None] * r[..., None, :] + 2.0 * p * (-da * k + db * kk)
+    return d_v + b * (_skew(v) @ k - _skew(x))
 
 
 def _node_alpha_jacobian(y: Array) -> Array:
@@ -233,12 +247,10 @@ def _node_alpha_jacobian(y: Array) -> Array:
     k = _skew(r)
     kk = k @ k
     x = jnp.cross(r, v)
-    q = -da[..., 0] * x + db[..., 0] * jnp.cross(r, x)
     p = jnp.sum(r * v, axis=-1)[..., None, None]
     eye = jnp.eye(3, dtype=y.dtype)
     d_a = eye - a * k + b * kk
-    d_v = 2.0 * q[..., :, None] * r[..., None, :] + 2.0 * p * (-da * k + db * kk)
-    d_v = d_v + b * (_skew(v) @ k - _skew(x))
+    d_v = _velocity_jacobian(r, v, k, kk, x, p, b, da, db)
 
     # d alpha / d r from the invariant form of `_node_alpha_hessian` with lam = e_k:
     # row k is 2 F_s r + F_L e_k + F_P r' + F_Q r'' - a (r'' x e_k) - 2 a' p (r' x e_k).
@@ -261,6 +273,16 @@ def _node_alpha_jacobian(y: Array) -> Array:
     d_r = d_r + f_p[..., :, None] * v[..., None, :] + (b0 * r)[..., :, None] * acc[..., None, :]
     d_r = d_r + a * _skew(acc) + 2.0 * a1[..., None] * p * _skew(v)
     return jnp.stack([d_r, d_v, d_a], axis=-2)
+
+
+def _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv):
+    """`(dF/ds, dF/dL, dF/dP)` of the invariant form of `_node_alpha_hessian` from its
+    features and coefficients (the other first derivatives are single coefficients)."""
+    f_s = -(b1 * s + b) * la - a1 * ta + b1 * ll * qq - 2.0 * a2 * pp * tv
+    f_s = f_s + 2.0 * b2 * ll * pp * pp - (2.0 * b2 * s + 3.0 * b1) * pp * lv + b1 * ll * vv
+    f_l = b * qq + 2.0 * b1 * pp * pp + b * vv
+    f_p = -2.0 * a1 * tv + 4.0 * b1 * ll * pp - (2.0 * b1 * s + b) * lv
+    return f_s, f_l, f_p
 
 
 def _dot3(p: list, q: list) -> Array:
@@ -304,10 +326,7 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     ll, qq, vv = _dot3(lam, r), _dot3(r, acc), _dot3(v, v)
     ta, tv, lv, la = _dot3(acc, lxr), _dot3(v, lxr), _dot3(lam, v), _dot3(lam, acc)
     c3 = 2.0 * b1 * s + b
-    f_s = -(b1 * s + b) * la - a1 * ta + b1 * ll * qq - 2.0 * a2 * pp * tv
-    f_s = f_s + 2.0 * b2 * ll * pp * pp - (2.0 * b2 * s + 3.0 * b1) * pp * lv + b1 * ll * vv
-    f_l = b * qq + 2.0 * b1 * pp * pp + b * vv
-    f_p = -2.0 * a1 * tv + 4.0 * b1 * ll * pp - c3 * lv
+    f_s, f_l, f_p = _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv)
     f_tv, f_q, f_a = -2.0 * a1 * pp, b * ll, 1.0 - b * s
     axl, vxl = _cross3(acc, lam), _cross3(v, lam)
     grad = [
@@ -342,7 +361,7 @@ def _segment_jacobian(z: Array) -> Array:
     # d (rdot1, rddot1) / d (delta, w1, a1): (S, 6, 9)
     dright = jax.vmap(jax.jacfwd(_right_end))(jnp.concatenate([delta, w1, a1], axis=-1))
     # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
-    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    scale = _per_order(h)  # (S, 3)
     y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, rdot1, rddot1)) * scale[:, None, :, None]
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
@@ -418,9 +437,7 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     ta, tv, la, lv = dot(acc, lxr), dot(v, lxr), dot(lam, acc), dot(lam, v)
     c1s, c1ss = -(b1 * s + b), -(b2 * s + 2.0 * b1)  # c1 = 1 - b s
     c3, c3s, c3ss = 2.0 * b1 * s + b, 2.0 * b2 * s + 3.0 * b1, 2.0 * b3 * s + 5.0 * b2
-    f_s = c1s * la - a1 * ta + b1 * ll * qq - 2.0 * a2 * pp * tv + 2.0 * b2 * ll * pp * pp
-    f_s = f_s - c3s * pp * lv + b1 * ll * vv
-    f_p = -2.0 * a1 * tv + 4.0 * b1 * ll * pp - c3 * lv
+    f_s, _, f_p = _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv)
     f_ss = c1ss * la - a2 * ta + b2 * ll * qq - 2.0 * a3 * pp * tv + 2.0 * b3 * ll * pp * pp
     f_ss = f_ss - c3ss * pp * lv + b2 * ll * vv
     f_sl = b1 * qq + 2.0 * b2 * pp * pp + b1 * vv
@@ -483,13 +500,9 @@ def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
     s = jnp.sum(r * r, axis=-1)
     a, b, da, db = coefficients(s)
     k = _skew(r)
-    x = jnp.cross(r, v)
-    q = -da[:, None] * x + db[:, None] * jnp.cross(r, x)
     p = jnp.sum(r * v, axis=-1)[:, None, None]
-    d_v = 2.0 * q[:, :, None] * r[:, None, :] + 2.0 * p * (
-        -da[:, None, None] * k + db[:, None, None] * (k @ k)
-    )
-    d_v = d_v + b[:, None, None] * (_skew(v) @ k - _skew(x))
+    c = [t[:, None, None] for t in (b, da, db)]
+    d_v = _velocity_jacobian(r, v, k, k @ k, jnp.cross(r, v), p, *c)
     return d_v, (2.0 * db * s + b, a, b, da, db)
 
 
@@ -539,7 +552,7 @@ def _node_values(z: Array, basis: np.ndarray, data: Array) -> tuple[Array, Array
     """The basis in time derivatives `ps` `(S, d, g, m)` (`1/h` per u-derivative) and
     `y = (r, r', r'')` `(S, g, 3, 3)` at its nodes, from the Hermite data `(S, 8, 3)`."""
     h = z[:, -1]
-    scale = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # (S, 3)
+    scale = _per_order(h)  # (S, 3)
     ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]
     return ps, jnp.einsum("sdgm,sml->sgdl", ps, data)
 
@@ -642,8 +655,7 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9)
-    per_order = jnp.stack([jnp.ones_like(h), 1.0 / h, 1.0 / (h * h)], axis=-1)  # h^-d
-    sc = jnp.repeat(per_order, 3, axis=-1)  # (S, 9)
+    sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     products = jnp.asarray(_basis_products(order), z.dtype)
     hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
