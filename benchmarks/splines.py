@@ -191,9 +191,8 @@ def bench_batch(batch: int, n: int):
 
     tj, kj = jnp.asarray(times), jnp.asarray(keys)
     out = {"batch": batch, "n": n, "scipy_loop_s": t_scipy}
-    # one vmap over the whole batch, and vmaps over chunks of `CHUNK` (`lax.map`): the
-    # members of a vmapped solve all run until the slowest has converged, and the
-    # chunks keep the per-segment work in cache
+    # one vmap over the whole batch (whose solves quatjax's batching rule runs in chunks
+    # of ~1024 segments on CPU), and `lax.map` over vmaps of `CHUNK` members
     variants = {
         "vmap": jax.vmap(lambda t, k: one((t, k))),
         "chunked": lambda t, k: jax.lax.map(one, (t, k), batch_size=CHUNK),
@@ -340,7 +339,8 @@ def markdown(results) -> str:
     b = results["batch"]
     out.append(
         f"\nBatch: {b['batch']} curves x {b['n']} keys against a Python loop of SciPy "
-        f"({b['scipy_loop_s']:.2f} s): one vmapped fit {b['vmap_s']:.2f} s "
+        f"({b['scipy_loop_s']:.2f} s): one vmapped fit (its solves in chunks of ~1024 "
+        f"segments) {b['vmap_s']:.2f} s "
         f"(compile {b['vmap_compile_s']:.1f} s, {b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
         f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x).\n"
@@ -369,22 +369,38 @@ def markdown(results) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="skip 10^4 keys, batch of 100")
+    parts = ["sampling", "fit", "batch", "energy", "mocap"]
+    parser.add_argument(
+        "--only",
+        choices=parts,
+        action="append",
+        help="rerun this part only (repeatable), keeping the others from the saved results",
+    )
     args = parser.parse_args()
     sizes = [10, 100, 1000] if args.quick else [10, 100, 1000, 10000]
-    results = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"{jax.devices()[0].platform}",
-        "sampling": bench_sampling(repeat=15),
-        "fit": bench_fit(sizes, repeat=9),
-        "batch": bench_batch(100 if args.quick else 1000, 20),
-        "energy": bench_energy(),
-        "mocap": bench_mocap(),
+    benches = {
+        "sampling": lambda: bench_sampling(repeat=15),
+        "fit": lambda: bench_fit(sizes, repeat=9),
+        "batch": lambda: bench_batch(100 if args.quick else 1000, 20),
+        "energy": bench_energy,
+        "mocap": bench_mocap,
     }
+    path = os.path.join(HERE, "results", "splines.json")
+    results = {}
+    if args.only:
+        with open(path) as f:
+            results = json.load(f)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    results["machine"] = machine + jax.devices()[0].platform
+    for name in args.only or parts:
+        results[name] = benches[name]()
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "splines.json"), "w") as f:
+    with open(path + ".tmp", "w") as f:
         json.dump(results, f, indent=1)
-    os.makedirs(os.path.join(ROOT, "docs", "figures"), exist_ok=True)
-    figure(os.path.join(ROOT, "docs", "figures", "acceleration.png"))
+    os.replace(path + ".tmp", path)  # never a half-written results file
+    if not args.only:
+        os.makedirs(os.path.join(ROOT, "docs", "figures"), exist_ok=True)
+        figure(os.path.join(ROOT, "docs", "figures", "acceleration.png"))
     print(f"Machine: {results['machine']}\n")
     print(markdown(results))
 

@@ -233,6 +233,51 @@ def test_newton_throughout_and_under_vmap():
         np.testing.assert_allclose(fitted.accelerations[i], one.accelerations, atol=1e-6)
 
 
+def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
+    """Under `jax.vmap` (on CPU) the members' solves run in strided chunks of about
+    `CHUNK` segments (`_solve_members`): with `CHUNK = 23`, five fits of 12 keys run in
+    three chunks of two (members 0 and 3, 1 and 4, 2 and a repeat of 4), and come back
+    in order, equal to single fits; with times shared (unbatched) and a batched clamped
+    start; and gradients pass through."""
+    calls = []
+    original = m._map_in_chunks
+
+    def spy(fn, xs, most, strided=False):
+        calls.append((jax.tree_util.tree_leaves(xs)[0].shape[0], most, strided))
+        return original(fn, xs, most, strided)
+
+    monkeypatch.setattr(m, "CHUNK", 23)  # 11 segments per fit: 2 members per chunk
+    monkeypatch.setattr(m, "_map_in_chunks", spy)
+    batch = [walk(N_KEYS, step, seed=40 + i) for i, step in enumerate((20, 60, 100, 140, 170))]
+    times = jnp.asarray(batch[0][0])
+    keys = jnp.stack([jnp.asarray(b[1]) for b in batch])
+    rates = jnp.asarray(np.random.default_rng(8).normal(size=(5, 3)))
+
+    def fit(k, v):
+        return qs.fit_minimal_acceleration(times, k, start_velocity=v)
+
+    fitted = jax.vmap(fit)(keys, rates)
+    assert (5, 2, True) in calls, calls
+    for i in range(5):
+        one = fit(keys[i], rates[i])
+        np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-8)
+        np.testing.assert_allclose(fitted.accelerations[i], one.accelerations, atol=1e-7)
+        np.testing.assert_allclose(fitted.coefficients[i], one.coefficients, atol=1e-8)
+
+    # derivatives (from `_implicit`, outside the batching rule) through the chunked
+    # vmap: the derivative of the summed energies along a direction in keys and rates
+    # against central differences of the same vmapped fits (one compiled program)
+    def total(k, v):
+        return jnp.sum(jax.vmap(lambda c: qs.energy(c))(jax.vmap(fit)(k, v)))
+
+    rng = np.random.default_rng(9)
+    dk, dv = (jnp.asarray(rng.normal(size=a.shape)) for a in (keys, rates))
+    _, slope = jax.jvp(total, (keys, rates), (dk, dv))
+    eps = 1e-6
+    diff = total(keys + eps * dk, rates + eps * dv) - total(keys - eps * dk, rates - eps * dv)
+    np.testing.assert_allclose(slope, diff / (2 * eps), rtol=1e-6)
+
+
 def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
     """`_by_chunks` (used above 1024 segments): equal chunks, padding dropped."""
     times, keys = walk(N_KEYS, 90, seed=6)

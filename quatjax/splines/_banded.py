@@ -60,6 +60,11 @@ def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]
     Factoring once and solving many right-hand sides costs ~6 ms and ~0.45 ms per
     solve for 1000 blocks of 12 x 12 (float64, CPU), where `BlockNewton` re-solves
     with a kept Hessian; equal to LU solves of each pivot to ~1e-15 (relative).
+    Measured and rejected at 10^4 blocks of 12 x 12 (63-87 ms here): one to six levels
+    of odd-even reduction before the sweep (batched inverses; 71-86 ms: LAPACK's
+    inverse costs ~2.3 us per pivot batched or not), pivots inverted by unrolled
+    Gauss-Jordan in the sweep (126-410 ms, a dozen kernels per step), and `unroll` of
+    the scan (65-114 ms). The sweep's two products alone take 24-33 ms.
     """
 
     def forward(c_prev, blocks):

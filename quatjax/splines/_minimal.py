@@ -422,7 +422,12 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     for 12k nodes against 58 ms, and no autodiff of the series to compile. (Written
     per component, skipping the zeros of `G` and `d2F/du2`, it ran 2.5-2.8x faster
     alone, but fits compiled 1-3 s slower, one fusion of it all, and ran no faster at
-    1000 keys: rejected.)
+    1000 keys: rejected. Written as `sum_i g_i h_i^T` with `h_i = sum_j (d2F/du_i
+    du_j) g_j` on `(..., 3)` parts, zeros skipped: 4-6 against 8-12 ms alone at 8192
+    nodes, equal to 2e-16, but in `_segment_hessian` 17-23 against 13-17 ms per 1024
+    segments, with or without optimization barriers: XLA fused it into the transposing
+    copy for the basis product and recomputed the per-node scalars for every entry.
+    Rejected too.)
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)
@@ -788,23 +793,40 @@ def _key_deltas(keys: Array) -> Array:
 CHUNK = 1024  # most segments per chunk of the solver's per-segment work (`_by_chunks`)
 
 
+def _map_in_chunks(fn, xs, most: int, strided: bool = False):
+    """`fn(xs)` for a batched `fn` of the pytree `xs` (leaves batched along axis 0), in
+    equal chunks of at most `most` through `lax.map`, the last row repeated to fill them
+    (one compiled body, where `lax.map(..., batch_size=)` compiles a second one for the
+    remainder). `strided`: chunk `j` takes rows `j, j + k, j + 2k, ...` of the `k`
+    chunks, so that each chunk spans a batch axis sharded in blocks over devices."""
+    s = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    k = -(-s // most)
+    if k == 1:
+        return fn(xs)
+    size = -(-s // k)
+
+    def fill(a):
+        a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (k * size - s, *a.shape[1:]))])
+        if strided:
+            return jnp.swapaxes(a.reshape(size, k, *a.shape[1:]), 0, 1)
+        return a.reshape(k, size, *a.shape[1:])
+
+    def unfill(o):
+        o = jnp.swapaxes(o, 0, 1) if strided else o
+        return o.reshape(k * size, *o.shape[2:])[:s]
+
+    out = jax.lax.map(fn, jax.tree_util.tree_map(fill, xs))
+    return jax.tree_util.tree_map(unfill, out)
+
+
 def _by_chunks(fn, z: Array):
     """`fn(z)` for a per-segment `fn` of `(S, _Z_SIZE)` inputs, in chunks of <= `CHUNK`.
 
-    Equal chunks (the last input repeated to fill them) through `lax.map`. At 10^4
-    keys the Hessian took 310-390 ms in one piece and 172-179 ms in chunks of 1000
-    (the gradient 59-77 against 37-42 ms): its per-node intermediates (~50 MB for
-    `curv`) no longer leave the cache. At 1000 keys chunks of 128-500 were no
-    faster.
+    At 10^4 keys the Hessian took 310-390 ms in one piece and 172-179 ms in chunks of
+    1000 (the gradient 59-77 against 37-42 ms): its per-node intermediates (~50 MB for
+    `curv`) no longer leave the cache. At 1000 keys chunks of 128-500 were no faster.
     """
-    s = z.shape[0]
-    k = -(-s // CHUNK)
-    if k == 1:
-        return fn(z)
-    size = -(-s // k)
-    z = jnp.concatenate([z, jnp.broadcast_to(z[-1:], (k * size - s, z.shape[1]))])
-    out = jax.lax.map(fn, z.reshape(k, size, z.shape[1]))
-    return jax.tree_util.tree_map(lambda o: o.reshape(k * size, *o.shape[2:])[:s], out)
+    return _map_in_chunks(fn, z, CHUNK)
 
 
 def _newton_gradient(y: Array, problem: _Problem):
@@ -1127,7 +1149,7 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
     frozen = jax.lax.stop_gradient(problem)
-    x, result, stats = _solve(frozen, jax.lax.stop_gradient(y0), solver, max_steps, throw)
+    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps, throw)
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
     return MinimalAcceleration(
@@ -1196,6 +1218,43 @@ def _flat_start(problem: _Problem) -> Array:
     alpha = jnp.concatenate([alpha_right, alpha_last[None]], axis=0)
     y0 = jnp.zeros((n, BLOCK), dtype)
     return y0.at[:, 0:3].set(m).at[:, 3:6].set(alpha)
+
+
+def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
+    """`_solve`; under `jax.vmap` on CPU, the members' solves in chunks of about `CHUNK`
+    segments in all (`_map_in_chunks`, strided).
+
+    A vmapped solve runs every step on arrays of the whole batch: 1000 fits of 20 keys
+    (19000 segments) took 2.1 s in one vmap and 1.0-1.1 s in chunks of 53 members
+    (0.9-1.0 s for `lax.map` over vmaps of 50 in the same runs), whose per-node
+    intermediates stay in the cache (as `_by_chunks` keeps them for one long curve)
+    and whose Hessian evaluations (decided for all members of a vmapped
+    `BlockNewton` together) are decided per chunk. Other backends keep one vmap, which
+    is what a GPU wants. The solve runs on stopped values (derivatives come from
+    `_implicit`), so the rule needs no derivative of its own.
+    """
+    static = {}  # the solver's non-array stats (`max_steps`), which custom_vmap cannot return
+
+    def one(problem, x0):
+        x, result, stats = _solve(problem, x0, solver, max_steps, throw)
+        static.update({k: v for k, v in stats.items() if not isinstance(v, jax.Array)})
+        return x, result, {k: v for k, v in stats.items() if isinstance(v, jax.Array)}
+
+    solve = jax.custom_batching.custom_vmap(one)
+
+    @solve.def_vmap
+    def _(axis_size, in_batched, problem, x0):
+        def batched(leaf, is_batched):
+            return leaf if is_batched else jnp.broadcast_to(leaf, (axis_size, *leaf.shape))
+
+        args = jax.tree_util.tree_map(batched, (problem, x0), tuple(in_batched))
+        segments = max(1, args[1].shape[1] - 1)  # args[1]: x0, (members, n, BLOCK)
+        members = max(1, CHUNK // segments) if jax.default_backend() == "cpu" else axis_size
+        out = _map_in_chunks(lambda a: jax.vmap(one)(*a), args, members, strided=True)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    x, result, stats = solve(problem, x0)
+    return x, result, {**stats, **static}
 
 
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
