@@ -211,15 +211,23 @@ def test_newton_recovers_from_a_bad_start():
 
 
 def test_newton_throughout_and_under_vmap():
-    """`reuse=0` evaluates the Hessian at every step; vmapped solves share the decision."""
-    times, keys = walk(N_KEYS, 60, seed=12)
-    lazy = qs.fit_minimal_acceleration(times, keys)
-    newton = qs.fit_minimal_acceleration(
-        times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, reuse=0.0)
-    )
-    assert int(newton.stats["num_hessians"]) == int(newton.stats["num_steps"]) <= 5
-    assert int(lazy.stats["num_hessians"]) < int(lazy.stats["num_steps"])
-    np.testing.assert_allclose(newton.velocities, lazy.velocities, atol=1e-8)
+    """`reuse=0` evaluates the Hessian at every step; the default's chord steps stop
+    within the tolerance (1e-8, in the solver's units) of Newton's limit, which
+    converges quadratically; vmapped solves share the decision."""
+    for step in (10, 60, 150):
+        times, keys = walk(N_KEYS, step, seed=12)
+        lazy = qs.fit_minimal_acceleration(times, keys)
+        newton = qs.fit_minimal_acceleration(
+            times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, reuse=0.0)
+        )
+        steps = int(newton.stats["num_steps"])
+        assert int(newton.stats["num_hessians"]) == steps <= (5 if step <= 60 else 12)
+        assert int(lazy.stats["num_hessians"]) < int(lazy.stats["num_steps"])
+        h = float(np.mean(np.diff(times)))  # `_Problem.scale`: omega h, alpha h^2
+        np.testing.assert_allclose(newton.velocities * h, lazy.velocities * h, atol=1e-8)
+        np.testing.assert_allclose(
+            newton.accelerations * h**2, lazy.accelerations * h**2, atol=1e-8
+        )
 
     batch = [walk(N_KEYS, step, seed=20 + i) for i, step in enumerate((30, 60, 120))]
     t = jnp.stack([jnp.asarray(b[0]) for b in batch])

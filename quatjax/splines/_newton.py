@@ -99,7 +99,14 @@ class BlockNewton(optx.AbstractMinimiser):
       test, while the damping is at most `initial_damping`), which saves the
       evaluation that would confirm it: 4 evaluations instead of 5 on the spline
       energy at 10-60 degree steps. The solution returned then includes that last
-      step.
+      step. (Tried and rejected: stopping chord steps on the a-posteriori bound
+      `theta / (1 - theta) |step|` of a contraction, `theta` the ratio of successive
+      chord steps (Hairer & Wanner, Solving ODEs II, IV.8): 106 instead of 116 steps
+      over the 12 walks of the fit's default solver and within the tolerance, but
+      with the unknowns 3.6e-9 instead of 5e-10 from a 1e-13 solve (the solver's
+      units) and a clamped 100-degree walk's coefficients 7e-8 instead of 4e-10, for
+      one evaluation in seven at 60 degrees; with the gradient's contraction as
+      `theta`, fits stopped up to 4e-7 from the limit.)
     - `initial_damping`: `lambda` of the first step.
     - `decrease`, `increase`: `lambda` is divided by `decrease` after a step that
       the quadratic model predicted well (actual over predicted change > 0.99)
