@@ -54,14 +54,31 @@ SCRIPT = textwrap.dedent(
     keys = jax.lax.associative_scan(qj.multiply, steps, axis=1)
     times = jnp.broadcast_to(jnp.arange(5.0), (8, 5))
     ts_ = jnp.linspace(0.0, 4.0, 33)
-    fit = jax.jit(jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)))
-    sharded = fit(jax.device_put(times, shard), jax.device_put(keys, shard))
     single = jnp.stack([qs.fit_minimal_acceleration(times[i], keys[i])(ts_) for i in range(8)])
-    assert isinstance(sharded.sharding, NamedSharding) and sharded.sharding.spec == P("batch")
-    err = float(jnp.max(jnp.abs(sharded - single)))
-    # a vmapped solve iterates until every member converges: equal to the solver tolerance
-    assert err < 1e-7, err
-    print("ok fit", err)
+    # one vmapped solve (32 segments), and the solves in strided chunks of two members
+    # (`_minimal._solve_members`, as for batches above ~1024 segments; the caches
+    # cleared, or the first program's batching would serve again)
+    chunks = []
+    map_in_chunks = qs._minimal._map_in_chunks
+
+    def spy(fn, xs, most, strided=False):
+        chunks.append((jax.tree_util.tree_leaves(xs)[0].shape[0], most, strided))
+        return map_in_chunks(fn, xs, most, strided)
+
+    qs._minimal._map_in_chunks = spy
+    for name, chunk, members in (("fit", 1024, 256), ("fit in chunks", 8, 2)):
+        qs._minimal.CHUNK = chunk
+        jax.clear_caches()
+        fit = jax.jit(jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)))
+        sharded = fit(jax.device_put(times, shard), jax.device_put(keys, shard))
+        spec = sharded.sharding.spec
+        assert isinstance(sharded.sharding, NamedSharding) and spec == P("batch"), (name, spec)
+        err = float(jnp.max(jnp.abs(sharded - single)))
+        # a vmapped solve iterates until every member converges: equal to the tolerance
+        assert err < 1e-7, (name, err)
+        assert (8, members, True) in chunks, (name, chunks)
+        chunks.clear()
+        print("ok", name, err)
     """
 )
 
@@ -74,5 +91,5 @@ def test_sharded_ops_and_fits_equal_single_device():
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900
     )
     assert p.returncode == 0, p.stdout + p.stderr
-    for name in ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "fit"):
+    for name in ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "fit", "fit in chunks"):
         assert f"ok {name}" in p.stdout, p.stdout
