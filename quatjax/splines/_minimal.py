@@ -1105,6 +1105,10 @@ def fit_minimal_acceleration(
     - `throw`: raise if the solve does not converge (also under `jit`); with
       `False`, inspect `curve.result`.
 
+    Under `jax.vmap` (many key sets of one length) the members' solves run together;
+    on CPU, batches of more than ~1024 segments in all run in chunks of about that
+    many, which keeps the solver's work in the cache.
+
     **Returns:** a `MinimalAcceleration` curve.
     """
     # Everything after the trace-time checks runs as one compiled program, cached by
@@ -1225,8 +1229,8 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: 
     segments in all (`_map_in_chunks`, strided).
 
     A vmapped solve runs every step on arrays of the whole batch: 1000 fits of 20 keys
-    (19000 segments) took 2.1 s in one vmap and 1.0-1.1 s in chunks of 53 members
-    (0.9-1.0 s for `lax.map` over vmaps of 50 in the same runs), whose per-node
+    (19000 segments) took 2.1 s in one vmap and 0.95-1.1 s in chunks of 53 members
+    (0.91-1.16 s for `lax.map` over vmaps of 50 in the same runs), whose per-node
     intermediates stay in the cache (as `_by_chunks` keeps them for one long curve)
     and whose Hessian evaluations (decided for all members of a vmapped
     `BlockNewton` together) are decided per chunk. Other backends keep one vmap, which
