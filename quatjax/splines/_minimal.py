@@ -258,17 +258,10 @@ def _node_alpha_jacobian(y: Array) -> Array:
     b0, a1, b1 = b[..., 0], da[..., 0], db[..., 0]
     p1, qq = p[..., 0], jnp.sum(r * acc, axis=-1, keepdims=True)
     vv = jnp.sum(v * v, axis=-1, keepdims=True)
-    f_s = (
-        -(b1 * s + b0) * acc
-        - a1 * jnp.cross(r, acc)
-        + b1 * r * qq
-        - 2.0 * a2 * p1 * x
-        + 2.0 * b2 * r * p1 * p1
-        - (2.0 * b2 * s + 3.0 * b1) * p1 * v
-        + b1 * r * vv
+    # the features with lam = e_k, per k: L = r, T_A = r x r'', T_v = x, lam_A = r'', lam_v = r'
+    f_s, f_l, f_p = _invariant_slopes(
+        s, b0, a1, b1, a2, b2, r, p1, qq, vv, jnp.cross(r, acc), x, acc, v
     )
-    f_l = b0 * qq + 2.0 * b1 * p1 * p1 + b0 * vv
-    f_p = -2.0 * a1 * x + 4.0 * b1 * r * p1 - (2.0 * b1 * s + b0) * v
     d_r = 2.0 * f_s[..., :, None] * r[..., None, :] + f_l[..., None] * eye
     d_r = d_r + f_p[..., :, None] * v[..., None, :] + (b0 * r)[..., :, None] * acc[..., None, :]
     d_r = d_r + a * _skew(acc) + 2.0 * a1[..., None] * p * _skew(v)
