@@ -145,11 +145,17 @@ def bench_fit(sizes, repeat: int):
             c = qs.fit_minimal_acceleration(t, k)
             return c.coefficients, c.stats["num_steps"], c.stats["num_hessians"]
 
-        fit = jax.jit(fit_stats)
+        # With the options an eager call compiles with (`qs.compiler_options()`); then
+        # with XLA's defaults, for comparison (that one reuses the trace of the fit:
+        # ~1 s that only the first pays, so the comparison favours the defaults).
         tj, kj = jnp.asarray(times), jnp.asarray(keys)
         t0 = time.perf_counter()
-        compiled = fit.lower(tj, kj).compile()
+        compiled = jax.jit(fit_stats, compiler_options=qs.compiler_options()).lower(tj, kj)
+        compiled = compiled.compile()
         t_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.jit(fit_stats).lower(tj, kj).compile()
+        t_compile_default = time.perf_counter() - t0
         medians, rounds = interleaved_times(
             {
                 "quatjax": lambda: jax.block_until_ready(compiled(tj, kj)),
@@ -165,6 +171,7 @@ def bench_fit(sizes, repeat: int):
                 "n": n,
                 "quatjax_ms": t_fit * 1e3,
                 "compile_s": t_compile,
+                "compile_default_s": t_compile_default,
                 "scipy_ms": t_scipy * 1e3,
                 "ratio": statistics.median(ratios),  # of the rounds' ratios
                 "steps": int(steps),
@@ -198,7 +205,7 @@ def bench_batch(batch: int, n: int):
         "chunked": lambda t, k: jax.lax.map(one, (t, k), batch_size=CHUNK),
     }
     for name, fn in variants.items():
-        fit = jax.jit(fn)
+        fit = jax.jit(fn, compiler_options=qs.compiler_options())
         t0 = time.perf_counter()
         compiled = fit.lower(tj, kj).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
@@ -324,17 +331,21 @@ def markdown(results) -> str:
     out.append(
         "\nFitting (60-degree steps; SciPy: `RotationSpline(times, rotations)`; in "
         "alternating rounds of three calls per library, the last one timed: medians of 9 "
-        "rounds, 3 at 10^4 keys, and the median of the rounds' ratios):\n"
+        "rounds, 3 at 10^4 keys, and the median of the rounds' ratios; compile: trace, "
+        "lowering and XLA's compilation, with `quatjax.splines.compiler_options()` as an "
+        "eager call has them, and with XLA's defaults):\n"
     )
     out.append(
-        "| keys | quatjax fit (ms) | solver steps (Hessians) | compile (s) | SciPy (ms) "
-        "| quatjax / SciPy |\n"
-        "| ---: | ---: | ---: | ---: | ---: | ---: |"
+        "| keys | quatjax fit (ms) | solver steps (Hessians) | compile (s) "
+        "| compile, XLA defaults (s) | SciPy (ms) | quatjax / SciPy |\n"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
     )
     for r in results["fit"]:
+        default = r.get("compile_default_s")
         out.append(
             f"| {r['n']} | {r['quatjax_ms']:.1f} | {r['steps']} ({r['hessians']}) | "
-            f"{r['compile_s']:.1f} | {r['scipy_ms']:.2f} | {r['ratio']:.1f}x |"
+            f"{r['compile_s']:.1f} | {'-' if default is None else f'{default:.1f}'} | "
+            f"{r['scipy_ms']:.2f} | {r['ratio']:.1f}x |"
         )
     b = results["batch"]
     out.append(

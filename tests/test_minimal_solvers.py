@@ -92,3 +92,43 @@ def test_gradients_by_implicit_differentiation_match_differences():
 
         fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
         np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-9, atol=1e-12)
+
+
+def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
+    from quatjax.splines import _minimal
+
+    options = qs.compiler_options()
+    assert options == _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
+    assert qs.compiler_options("gpu") == {}  # none known to help there
+    assert _minimal._top_level_fit("cpu") is not _minimal._fit  # what eager calls take
+    times, keys = walk(7, 80, seed=3)
+    eager = qs.fit_minimal_acceleration(times, keys)
+    fit = jax.jit(
+        lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients, compiler_options=options
+    )
+    np.testing.assert_allclose(fit(times, keys), eager.coefficients, atol=1e-12)
+    # compiled on its own (with the options): eagerly and under eager vmaps only
+    seen = []
+
+    def probe(x):
+        seen.append(_minimal._compiled_on_its_own((x, 1, "static")))
+        return x
+
+    x = jnp.ones((2, 2))
+    probe(x)
+    jax.vmap(jax.vmap(probe))(x)
+    jax.jit(probe)(x)
+    jax.grad(lambda y: jnp.sum(probe(y)))(x)
+    jax.jit(jax.vmap(probe))(x)
+    jax.vmap(jax.grad(lambda y: jnp.sum(probe(y))))(x)
+    assert seen == [True, True, False, False, False, False]
+    # an option this XLA does not take: probed once, then none are used
+    monkeypatch.setitem(_minimal._COMPILER_OPTIONS, "cpu", {"xla_no_such_option": True})
+    _minimal._accepted_options.cache_clear()
+    _minimal._top_level_fit.cache_clear()
+    try:
+        assert qs.compiler_options() == {}
+        assert _minimal._top_level_fit("cpu") is _minimal._fit  # (the plain jit)
+    finally:
+        _minimal._accepted_options.cache_clear()
+        _minimal._top_level_fit.cache_clear()

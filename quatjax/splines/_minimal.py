@@ -1024,7 +1024,7 @@ def _euler_lagrange(curve: MinimalAcceleration, t: Array) -> Array:
 def _end_velocity(v, name: str, dtype) -> Array:
     """A world-frame end velocity `(3,)` checked for shape; zeros for a free end."""
     if v is None:
-        return jnp.zeros((3,), dtype)
+        return np.zeros((3,), dtype)  # NumPy: nothing to dispatch in an eager call
     v = as_float(v, name).astype(dtype)
     if v.shape != (3,):
         raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}.")
@@ -1102,6 +1102,12 @@ def fit_minimal_acceleration(
     on CPU, batches of more than ~1024 segments in all run in chunks of about that
     many, which keeps the solver's work in the cache.
 
+    An eager call (or one under eager `jax.vmap`s) runs one compiled program, cached
+    by shapes, dtypes and options, and compiled with `compiler_options()` (on CPU:
+    ~40% less compile time). Under your own `jax.jit` the fit compiles as part of
+    your program: pass `compiler_options=quatjax.splines.compiler_options()` there
+    for the same gain.
+
     **Returns:** a `MinimalAcceleration` curve.
     """
     # Everything after the trace-time checks runs as one compiled program, cached by
@@ -1120,11 +1126,86 @@ def fit_minimal_acceleration(
     # natural end: alpha = 0 is pinned; clamped end: omega is
     for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
         mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
-    return _fit(times, keys, jnp.asarray(mask), v0, v1, solver, max_steps, throw)
+    args = (times, keys, mask, v0, v1, solver, max_steps, throw)
+    alone = _compiled_on_its_own(args)
+    return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
 
 
-@eqx.filter_jit
-def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
+def _compiled_on_its_own(args) -> bool:
+    """Whether the fit's program is compiled on its own: called eagerly, or under eager
+    `jax.vmap`s only (whose batched program then runs at the top level); not inside a
+    `jit`, `grad` or other transformation, where it is part of the caller's program."""
+    if not any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(args)):
+        return True
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
+        trace = core.trace_ctx.trace
+        while isinstance(trace, batching.BatchTrace):
+            trace = trace.parent_trace
+        return isinstance(trace, core.EvalTrace)
+    except Exception:  # JAX's internals moved: the fit is then compiled as the caller's
+        return False
+
+
+# XLA options for the fit's program where it is compiled on its own (an eager call,
+# or one under eager `vmap`s; inside the caller's `jit` or `grad` it is part of the
+# caller's program, whose options are the caller's: JAX refuses them on a nested
+# `jit`). On XLA's CPU backend, its newer "fusion emitters" and LLVM's -O2 spend
+# most of the fit's compile time on ~400 small kernels. Measured on a 2-core machine (trace and
+# lowering ~1.5 s apart): 10 keys compiled in 8.7-8.9 s with the defaults, 5.1-5.7 s
+# without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 / 3.5-3.8 /
+# 3.2-3.6 s; 10^4 keys 6.5-7.4 / 4.8-6.8 / 3.9-5.5 s; the compiled fits ran equally
+# fast (median ratios 0.98-1.01 in alternating runs at 1000 and 10^4 keys) and
+# agreed to 1.5e-13. -O0 compiled in 2.2 s but ran 1.8x slower. A first eager call
+# on 10 keys (trace, compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an
+# eager vmap over 6 of them 16.4 s before, 10.3 s after.
+_COMPILER_OPTIONS = {
+    "cpu": {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
+}
+
+
+@functools.cache
+def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
+    options = _COMPILER_OPTIONS.get(backend, {})
+    if options:
+        try:  # probed once on a trivial program
+            jax.jit(lambda x: x + 1, compiler_options=options).lower(np.float32(0)).compile()
+        except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
+            return ()
+    return tuple(options.items())
+
+
+def compiler_options(backend: str | None = None) -> dict[str, Any]:
+    """XLA compiler options that compile the fit faster on `backend` (default: JAX's).
+
+    An eager `fit_minimal_acceleration` call uses them; inside your own `jax.jit`
+    the fit is part of your program, compiled with your options, so pass these:
+    `jax.jit(f, compiler_options=quatjax.splines.compiler_options())`. On CPU they
+    turn off XLA's fusion emitters and compile at LLVM -O1: the fit compiles in
+    ~40% less time and runs as fast. Empty where no option is known to help, or
+    where this JAX or XLA does not take them.
+    """
+    return dict(_accepted_options(backend or jax.default_backend()))
+
+
+@functools.cache
+def _top_level_fit(backend: str):
+    """`_fit`, compiled with `compiler_options(backend)` where there are any."""
+    options = compiler_options(backend)
+    # A program that calls `_fit`, so that the trace of `_fit` (~1-2 s) is shared
+    # with fits under `jit` and `vmap` of the same shapes (jax caches it per jit).
+    return eqx.filter_jit(_call_fit, compiler_options=options) if options else _fit
+
+
+def _call_fit(*args):
+    return _fit(*args)
+
+
+def _fit_program(
+    times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
+) -> MinimalAcceleration:
     times, keys = check_times_keys(times, keys)
     keys = eqx.error_if(keys, ~jnp.all(jnp.isfinite(keys)), "`keys` must be finite (no NaN).")
     keys = eqx.error_if(keys, jnp.any(_norm2(keys) == 0), "`keys` must be non-zero quaternions.")
@@ -1158,6 +1239,9 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
         result,
         stats,
     )
+
+
+_fit = eqx.filter_jit(_fit_program)
 
 
 def _flat_start(problem: _Problem) -> Array:

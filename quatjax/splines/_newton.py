@@ -157,7 +157,10 @@ class BlockNewton(optx.AbstractMinimiser):
         if self.hessian is None:
             struct = aux_struct
         else:
-            struct = (aux_struct, jax.eval_shape(self.hessian, y, args))
+            # the blocks' shapes are the contract's, `(n, b, b)`: no `jax.eval_shape`
+            # of `hessian` (a trace of its own, ~0.2 s of the fit's first call)
+            blocks = jax.ShapeDtypeStruct(y.shape + y.shape[-1:], y.dtype)
+            struct = (aux_struct, (blocks, blocks, blocks))
         grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), struct)
         factors = () if self.hessian is None else (hessian[0], hessian[0])
         return _State(
