@@ -1170,8 +1170,9 @@ _COMPILER_OPTIONS = {
 def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
     options = _COMPILER_OPTIONS.get(backend, {})
     if options:
-        try:  # probed once on a trivial program
-            jax.jit(lambda x: x + 1, compiler_options=options).lower(np.float32(0)).compile()
+        try:  # probed once on a trivial program, on that backend
+            x = jax.device_put(np.float32(0), jax.devices(backend)[0])
+            jax.jit(lambda x: x + 1, compiler_options=options).lower(x).compile()
         except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
             return ()
     return tuple(options.items())
