@@ -352,7 +352,8 @@ def markdown(results) -> str:
         f"\nBatch: {b['batch']} curves x {b['n']} keys against a Python loop of SciPy "
         f"({b['scipy_loop_s']:.2f} s): one vmapped fit (its solves in chunks of ~1024 "
         f"segments) {b['vmap_s']:.2f} s "
-        f"(compile {b['vmap_compile_s']:.1f} s, {b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
+        f"(compile, with `compiler_options()`, {b['vmap_compile_s']:.1f} s, "
+        f"{b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
         f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x).\n"
     )

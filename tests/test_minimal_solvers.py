@@ -71,14 +71,16 @@ def test_gradients_by_implicit_differentiation_match_differences():
     # ended ~1e-11 from the optimum, differently for each perturbed input)
     solver = qs.BlockNewton(rtol=1e-13, atol=1e-13)
 
-    @jax.jit
-    def sample(k, tm, v0):
+    def fitted(k, tm, v0):
         c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0, solver=solver)
         return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
 
+    # jitted as the docstring advises, with the options that compile the fit faster
+    sample = jax.jit(fitted, compiler_options=qs.compiler_options())
+    grad = jax.jit(jax.grad(fitted, argnums=(0, 1, 2)), compiler_options=qs.compiler_options())
     v0 = jnp.asarray([0.1, 0.2, -0.3])
     args = (jnp.asarray(keys), jnp.asarray(times), v0)
-    grads = jax.grad(sample, argnums=(0, 1, 2))(*args)
+    grads = grad(*args)
     rng = np.random.default_rng(0)
     # Five-point differences at h = 1e-3 (truncation ~h^4) agree to 2e-12 to 8e-12
     # relative for all three argument groups (measured); with the Levenberg-Marquardt
@@ -111,17 +113,18 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     seen = []
 
     def probe(x):
-        seen.append(_minimal._compiled_on_its_own((x, 1, "static")))
+        seen.append(_minimal._compiled_on_its_own())
         return x
 
     x = jnp.ones((2, 2))
     probe(x)
     jax.vmap(jax.vmap(probe))(x)
     jax.jit(probe)(x)
+    jax.jit(lambda: probe(np.ones(2)))()  # concrete arguments inside a jit
     jax.grad(lambda y: jnp.sum(probe(y)))(x)
     jax.jit(jax.vmap(probe))(x)
     jax.vmap(jax.grad(lambda y: jnp.sum(probe(y))))(x)
-    assert seen == [True, True, False, False, False, False]
+    assert seen == [True, True, False, False, False, False, False]
     # an option this XLA does not take: probed once, then none are used
     monkeypatch.setitem(_minimal._COMPILER_OPTIONS, "cpu", {"xla_no_such_option": True})
     _minimal._accepted_options.cache_clear()

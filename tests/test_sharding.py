@@ -69,7 +69,10 @@ SCRIPT = textwrap.dedent(
     for name, chunk, members in (("fit", 1024, 256), ("fit in chunks", 8, 2)):
         qs._minimal.CHUNK = chunk
         jax.clear_caches()
-        fit = jax.jit(jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)))
+        fit = jax.jit(
+            jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)),
+            compiler_options=qs.compiler_options(),
+        )
         sharded = fit(jax.device_put(times, shard), jax.device_put(keys, shard))
         spec = sharded.sharding.spec
         assert isinstance(sharded.sharding, NamedSharding) and spec == P("batch"), (name, spec)

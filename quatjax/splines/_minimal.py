@@ -1127,16 +1127,15 @@ def fit_minimal_acceleration(
     for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
         mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
-    alone = _compiled_on_its_own(args)
+    alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
 
 
-def _compiled_on_its_own(args) -> bool:
+def _compiled_on_its_own() -> bool:
     """Whether the fit's program is compiled on its own: called eagerly, or under eager
     `jax.vmap`s only (whose batched program then runs at the top level); not inside a
-    `jit`, `grad` or other transformation, where it is part of the caller's program."""
-    if not any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(args)):
-        return True
+    `jit`, `grad` or other transformation (even with concrete arguments, as from a
+    closure), where it is part of the caller's program."""
     try:
         from jax._src import core
         from jax._src.interpreters import batching
@@ -1153,12 +1152,12 @@ def _compiled_on_its_own(args) -> bool:
 # or one under eager `vmap`s; inside the caller's `jit` or `grad` it is part of the
 # caller's program, whose options are the caller's: JAX refuses them on a nested
 # `jit`). On XLA's CPU backend, its newer "fusion emitters" and LLVM's -O2 spend
-# most of the fit's compile time on ~400 small kernels. Measured on a 2-core machine (trace and
-# lowering ~1.5 s apart): 10 keys compiled in 8.7-8.9 s with the defaults, 5.1-5.7 s
-# without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 / 3.5-3.8 /
-# 3.2-3.6 s; 10^4 keys 6.5-7.4 / 4.8-6.8 / 3.9-5.5 s; the compiled fits ran equally
-# fast (median ratios 0.98-1.01 in alternating runs at 1000 and 10^4 keys) and
-# agreed to 1.5e-13. -O0 compiled in 2.2 s but ran 1.8x slower. A first eager call
+# most of the fit's compile time on ~400 small kernels. Measured on a 2-core machine
+# (trace and lowering ~1.5 s apart): 10 keys compiled in 8.7-8.9 s with the defaults,
+# 5.1-5.7 s without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 /
+# 3.5-3.8 / 3.2-3.6 s; 10^4 keys 6.5-7.4 / 4.8-6.8 / 3.9-5.5 s; the compiled fits
+# ran equally fast (median ratios 0.98-1.01 in alternating runs at 1000 and 10^4
+# keys, 1.006 for 1000 vmapped fits of 20 keys) and agreed to 1.5e-13. -O0 compiled in 2.2 s but ran 1.8x slower. A first eager call
 # on 10 keys (trace, compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an
 # eager vmap over 6 of them 16.4 s before, 10.3 s after.
 _COMPILER_OPTIONS = {
