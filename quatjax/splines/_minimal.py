@@ -1157,9 +1157,10 @@ def _compiled_on_its_own() -> bool:
 # 5.1-5.7 s without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 /
 # 3.5-3.8 / 3.2-3.6 s; 10^4 keys 6.5-7.4 / 4.8-6.8 / 3.9-5.5 s; the compiled fits
 # ran equally fast (median ratios 0.98-1.01 in alternating runs at 1000 and 10^4
-# keys, 1.006 for 1000 vmapped fits of 20 keys) and agreed to 1.5e-13. -O0 compiled in 2.2 s but ran 1.8x slower. A first eager call
-# on 10 keys (trace, compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an
-# eager vmap over 6 of them 16.4 s before, 10.3 s after.
+# keys, 1.006 for 1000 vmapped fits of 20 keys) and agreed to 1.5e-13. -O0
+# compiled in 2.2 s but ran 1.8x slower. A first eager call on 10 keys (trace,
+# compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an eager vmap over 6 of
+# them 16.4 s before, 10.3 s after.
 _COMPILER_OPTIONS = {
     "cpu": {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
 }
