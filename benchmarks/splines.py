@@ -150,8 +150,8 @@ def bench_fit(sizes, repeat: int):
         # ~1 s that only the first pays, so the comparison favours the defaults).
         tj, kj = jnp.asarray(times), jnp.asarray(keys)
         t0 = time.perf_counter()
-        compiled = jax.jit(fit_stats, compiler_options=qs.compiler_options()).lower(tj, kj)
-        compiled = compiled.compile()
+        lowered = jax.jit(fit_stats, compiler_options=qs.compiler_options()).lower(tj, kj)
+        compiled = lowered.compile()
         t_compile = time.perf_counter() - t0
         t0 = time.perf_counter()
         jax.jit(fit_stats).lower(tj, kj).compile()

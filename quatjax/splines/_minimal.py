@@ -1204,9 +1204,8 @@ def _call_fit(*args):
     return _fit(*args)
 
 
-def _fit_program(
-    times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
-) -> MinimalAcceleration:
+@eqx.filter_jit
+def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
     times, keys = check_times_keys(times, keys)
     keys = eqx.error_if(keys, ~jnp.all(jnp.isfinite(keys)), "`keys` must be finite (no NaN).")
     keys = eqx.error_if(keys, jnp.any(_norm2(keys) == 0), "`keys` must be non-zero quaternions.")
@@ -1240,9 +1239,6 @@ def _fit_program(
         result,
         stats,
     )
-
-
-_fit = eqx.filter_jit(_fit_program)
 
 
 def _flat_start(problem: _Problem) -> Array:
