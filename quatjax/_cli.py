@@ -133,6 +133,24 @@ def _fit_all(times, keys, method: str, progress: bool):
     return jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves), *curves)
 
 
+def _sample_all(curves, t):
+    """Orientations `(curves, samples, 4)`, world angular velocities and energies."""
+    import equinox as eqx
+    import jax
+
+    from . import splines as qs
+
+    # one compiled program: eagerly, each op of the curves' evaluation is dispatched on
+    # its own (7.0 s for 501 samples of the 8-key example, against 1.5 s compiled)
+    @eqx.filter_jit(compiler_options=qs.compiler_options())
+    def sample(curves, t):
+        q = jax.vmap(lambda c: c(t))(curves)
+        w = jax.vmap(lambda c: c.angular_velocity(t))(curves)
+        return q, w, jax.vmap(qs.energy)(curves)
+
+    return sample(curves, t)
+
+
 def _plot(path: str, t, q, w, times, keys, names, title: str):
     import matplotlib
 
@@ -207,8 +225,6 @@ def fit_command(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from . import splines as qs
-
     t0 = time.perf_counter()
     curves = _fit_all(times, keys, args.method, not args.quiet)
     rate = args.rate if args.rate is not None else (100.0 if len(times) < 100 else None)
@@ -216,10 +232,7 @@ def fit_command(args: argparse.Namespace) -> int:
         rate = (len(times) - 1) / (times[-1] - times[0])
     count = int(np.floor((times[-1] - times[0]) * rate + 1e-9)) + 1
     t = times[0] + np.arange(count) / rate
-    tj = jnp.asarray(t)
-    q = np.asarray(jax.vmap(lambda c: c(tj))(curves))
-    w = np.asarray(jax.vmap(lambda c: c.angular_velocity(tj))(curves))
-    energy = np.asarray(jax.vmap(qs.energy)(curves))
+    q, w, energy = (np.asarray(a) for a in _sample_all(curves, jnp.asarray(t)))
     elapsed = time.perf_counter() - t0
 
     _atomic_write(out, lambda p: _write_csv(p, t, q, w, names))

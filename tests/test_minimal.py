@@ -1,5 +1,8 @@
 """The minimal-acceleration fit: exact answers, optimality, C2, robustness, gradients."""
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -11,6 +14,7 @@ from scipy.spatial.transform import RotationSpline
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
+from quatjax.splines._curve import AbstractCurve
 
 from .test_splines import walk
 
@@ -126,7 +130,7 @@ def test_energy_is_stationary_under_perturbations():
 
 
 def test_euler_lagrange_residual_is_small():
-    times, keys = walk(10, 60, seed=4, uniform=True)
+    times, keys = walk(12, 60, seed=4, uniform=True)
     c = qs.fit_minimal_acceleration(times, keys)
     t = np.linspace(times[0], times[-1], 500)
     res = np.abs(np.asarray(c.euler_lagrange_residual(t))).max()
@@ -206,16 +210,20 @@ def test_ten_thousand_keys():
         assert jump < 1e-6 * amax
 
 
+# Compiled (with the fit's compiler options) once per dtype for the parametrised tests
+# below: eagerly, each op of the forward-mode Jacobian was dispatched on its own (~19 s
+# per dtype, against ~4 s compiled).
+_jit = functools.partial(jax.jit, compiler_options=qs.compiler_options())
+_forward_jacobian = _jit(jax.vmap(jax.jacfwd(m._one_segment)))
+_segment_jacobian = _jit(m._segment_jacobian)
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("scale", [1e-3, 0.5, 2.5])
 def test_segment_jacobian_by_chain_rule_equals_forward_mode(dtype, scale):
     # The solver's per-segment Jacobian is assembled by hand (`_segment_jacobian`);
     # it must equal plain forward mode through the residuals, small and large
     # rotations (near the series / closed-form switch of the SO(3) coefficients).
-    import jax
-
-    from quatjax.splines import _minimal as m
-
     rng = np.random.default_rng(3)
     z = rng.normal(size=(20, m._Z_SIZE)) * scale
     z[:, -1] = rng.uniform(0.2, 3.0, 20)
@@ -223,8 +231,8 @@ def test_segment_jacobian_by_chain_rule_equals_forward_mode(dtype, scale):
     norm = np.linalg.norm(delta, axis=-1, keepdims=True)
     z[:, m._Z_DELTA] = np.where(norm > 3.0, delta / norm * 3.0, delta)  # |delta| < pi
     z = jnp.asarray(z, dtype)
-    expected = jax.vmap(jax.jacfwd(m._one_segment))(z)
-    got = m._segment_jacobian(z)
+    expected = _forward_jacobian(z)
+    got = _segment_jacobian(z)
     assert got.shape == expected.shape == (20, 3 * m.QUAD_ORDER, m._Z_SIZE)
     tol = 1e-12 if dtype == jnp.float64 else 2e-5
     np.testing.assert_allclose(got, expected, atol=tol * float(jnp.abs(expected).max()), rtol=0)
@@ -234,11 +242,7 @@ def test_segment_jacobian_by_chain_rule_equals_forward_mode(dtype, scale):
 def test_closed_form_rates_equal_the_jvp_of_the_curve(frame):
     # MinimalAcceleration overrides the base class's jvp-through-q(t) rates with
     # closed forms; both must agree inside, at the ends and (zero) outside the range.
-    import jax
-
-    from quatjax.splines._curve import AbstractCurve
-
-    times, keys = walk(6, 120)
+    times, keys = walk(12, 120)
     c = qs.fit_minimal_acceleration(times, keys)
     t = np.concatenate([np.linspace(times[0] - 0.5, times[-1] + 0.5, 101), times])
     w = np.asarray(c.angular_velocity(t, frame))
@@ -251,7 +255,11 @@ def test_closed_form_rates_equal_the_jvp_of_the_curve(frame):
     # a Python float is an array argument, not a static one (no recompilation)
     np.testing.assert_allclose(c.angular_velocity(float(times[2]), frame), w[101 + 2], atol=0)
 
+
+def test_euler_lagrange_residual_equals_the_jvp_tower():
     # the Euler-Lagrange residual against the four-level jvp tower of q(t)
+    times, keys = walk(12, 120)
+    c = qs.fit_minimal_acceleration(times, keys)
     s = jnp.asarray(np.linspace(times[0] + 0.01, times[-1] - 0.01, 37))
     ones = jnp.ones_like(s)
 
@@ -261,6 +269,7 @@ def test_closed_form_rates_equal_the_jvp_of_the_curve(frame):
     def d(f):
         return lambda u: jax.jvp(f, (u,), (ones,))[1]
 
-    expected = d(d(d(body_w)))(s) + jnp.cross(body_w(s), d(d(body_w))(s))
+    # compiled: eagerly, the tower's ops are dispatched one by one (~30 s)
+    expected = _jit(lambda s: d(d(d(body_w)))(s) + jnp.cross(body_w(s), d(d(body_w))(s)))(s)
     got = c.euler_lagrange_residual(s)
     np.testing.assert_allclose(got, expected, atol=1e-8 * float(jnp.abs(expected).max()))

@@ -1,6 +1,7 @@
 """The minimal-acceleration fit with other solvers, dtypes and transformations.
 
-Apart from `test_minimal.py` so that the two halves run on different test workers.
+Apart from `test_minimal.py` so that the two halves run on different test workers. Fits
+here have 6 keys where the test allows, so that they share one compiled program.
 """
 
 import equinox as eqx
@@ -17,7 +18,7 @@ from .test_splines import walk
 
 
 def test_float32():
-    times, keys = walk(8, 60, seed=5)
+    times, keys = walk(6, 60, seed=5)
     c = qs.fit_minimal_acceleration(jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32))
     assert c.coefficients.dtype == jnp.float32
     np.testing.assert_allclose(
@@ -103,7 +104,7 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     assert options == _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
     assert qs.compiler_options("gpu") == {}  # none known to help there
     assert _minimal._top_level_fit("cpu") is not _minimal._fit  # what eager calls take
-    times, keys = walk(7, 80, seed=3)
+    times, keys = walk(6, 80, seed=3)
     eager = qs.fit_minimal_acceleration(times, keys)
     fit = jax.jit(
         lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients, compiler_options=options

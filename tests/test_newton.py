@@ -24,19 +24,22 @@ def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
     return m._segment_energy(jnp.concatenate([u, z[18:]]), order)
 
 
-# jitted once per module, so that the parametrised tests share their compilations
-_alpha_hessian = jax.jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
-_closed_alpha_hessian = jax.jit(m._node_alpha_hessian)
-_alpha_gradient = jax.jit(jax.vmap(jax.grad(lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2))))
-_closed_alpha_gradient = jax.jit(m._node_alpha_gradient)
-_segment_gradient = jax.jit(m._segment_gradient)
-_segment_hessian = jax.jit(m._segment_hessian, static_argnums=1)
-_energy_grad = jax.jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
-_energy_hessian = jax.jit(
+# jitted once per module, so that the parametrised tests share their compilations, with
+# the fit's compiler options (the same results, compiled in ~0.6x the time)
+OPTIONS = qs.compiler_options()
+jit = functools.partial(jax.jit, compiler_options=OPTIONS)
+_alpha_hessian = jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
+_closed_alpha_hessian = jit(m._node_alpha_hessian)
+_alpha_gradient = jit(jax.vmap(jax.grad(lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2))))
+_closed_alpha_gradient = jit(m._node_alpha_gradient)
+_segment_gradient = jit(m._segment_gradient)
+_segment_hessian = jit(m._segment_hessian, static_argnums=1)
+_energy_grad = jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
+_energy_hessian = jit(
     jax.vmap(jax.hessian(_segment_energy_in_unknowns), (0, 0, None)), static_argnums=2
 )
-_residuals = jax.jit(jax.vmap(m._one_segment))
-_jacobian = jax.jit(m._segment_jacobian)
+_residuals = jit(jax.vmap(m._one_segment))
+_jacobian = jit(m._segment_jacobian)
 N_KEYS = 12  # one key count for every fit here: one compilation
 
 
@@ -280,7 +283,9 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
 
     rng = np.random.default_rng(9)
     dk, dv = (jnp.asarray(rng.normal(size=a.shape)) for a in (keys, rates))
-    _, slope = jax.jvp(total, (keys, rates), (dk, dv))
+    # jitted with the fit's compiler options: 21 s to compile against 35 s eagerly
+    jvp = jax.jit(lambda k, v: jax.jvp(total, (k, v), (dk, dv))[1], compiler_options=OPTIONS)
+    slope = jvp(keys, rates)
     eps = 1e-6
     diff = total(keys + eps * dk, rates + eps * dv) - total(keys - eps * dk, rates - eps * dv)
     np.testing.assert_allclose(slope, diff / (2 * eps), rtol=1e-6)
@@ -296,7 +301,7 @@ def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
     whole = (_segment_gradient(z), _segment_hessian(z, m.HESSIAN_ORDER))
     monkeypatch.setattr(m, "CHUNK", 4)  # three chunks of 4, one row of padding
     hess8 = functools.partial(m._segment_hessian, order=m.HESSIAN_ORDER)
-    chunked = jax.jit(lambda z: (m._by_chunks(m._segment_gradient, z), m._by_chunks(hess8, z)))(z)
+    chunked = jit(lambda z: (m._by_chunks(m._segment_gradient, z), m._by_chunks(hess8, z)))(z)
     leaves = jax.tree_util.tree_leaves
     for got, ref in zip(leaves(chunked), leaves(whole), strict=True):
         assert got.shape == ref.shape

@@ -52,9 +52,19 @@ class AbstractCurve(eqx.Module):
         u = (tc - times[i]) / (times[i + 1] - times[i])
         return i, u
 
+    # `__call__` and `angular_velocity` are compiled (`_orientation`, `_velocity`; `t`
+    # made an array first, so that a Python float is not a static argument): eagerly,
+    # each of their few hundred ops is dispatched on its own. First calls on 2001
+    # samples of 8 keys in a fresh process (2-core CPU): orientation 3.4-3.8 s eager
+    # against 0.5-1.1 s compiled (minimal, squad, Catmull-Rom), velocity 4.6-5.8 s
+    # against 0.7-3.0 s (slerp, squad, Catmull-Rom); later calls 100-300 ms against
+    # 1-4 ms. The acceleration's second-order jvp stays eager: compiled, Catmull-Rom's
+    # took 8.6 s against 6.1 s (and `energy` 11.6 against 6.5 s).
     def __call__(self, t: ArrayLike) -> Float[Array, "... 4"]:
         """Orientation at times `t` (any shape) -> `t.shape + (4,)`."""
-        t = jnp.asarray(t, dtype=self.times.dtype)
+        return _orientation(self, jnp.asarray(t, dtype=self.times.dtype))
+
+    def _evaluate(self, t: Array) -> Array:
         i, u = self._locate(t)
         return self._segment(i, u)
 
@@ -63,7 +73,7 @@ class AbstractCurve(eqx.Module):
         ones = jnp.ones_like(t)
 
         def first(s):
-            return jax.jvp(self.__call__, (s,), (ones,))
+            return jax.jvp(self._evaluate, (s,), (ones,))
 
         (q, dq), (_, ddq) = jax.jvp(first, (t,), (ones,))
         return q, dq, ddq
@@ -71,11 +81,7 @@ class AbstractCurve(eqx.Module):
     def angular_velocity(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         """Angular velocity (rad/s) at `t` -> `t.shape + (3,)`, world or body frame."""
         _check_frame(frame)
-        t = jnp.asarray(t, dtype=self.times.dtype)
-        ones = jnp.ones_like(t)
-        q, dq = jax.jvp(self.__call__, (t,), (ones,))
-        w = _mul(dq, _conj(q)) if frame == "world" else _mul(_conj(q), dq)
-        return 2.0 * w[..., 1:]
+        return _velocity(self, jnp.asarray(t, dtype=self.times.dtype), frame)
 
     def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         """Angular acceleration (rad/s^2) at `t` -> `t.shape + (3,)`, world or body frame."""
@@ -86,6 +92,18 @@ class AbstractCurve(eqx.Module):
         else:
             a = _mul(_conj(dq), dq) + _mul(_conj(q), ddq)
         return 2.0 * a[..., 1:]
+
+
+@eqx.filter_jit
+def _orientation(curve: AbstractCurve, t: Array) -> Array:
+    return curve._evaluate(t)
+
+
+@eqx.filter_jit
+def _velocity(curve: AbstractCurve, t: Array, frame: str) -> Array:
+    q, dq = jax.jvp(curve._evaluate, (t,), (jnp.ones_like(t),))
+    w = _mul(dq, _conj(q)) if frame == "world" else _mul(_conj(q), dq)
+    return 2.0 * w[..., 1:]
 
 
 _CELLS_PER_SEGMENT = 4
