@@ -59,7 +59,10 @@ class AbstractCurve(eqx.Module):
     # against 0.5-1.1 s compiled (minimal, squad, Catmull-Rom), velocity 4.6-5.8 s
     # against 0.7-3.0 s (slerp, squad, Catmull-Rom); later calls 100-300 ms against
     # 1-4 ms. The acceleration's second-order jvp stays eager: compiled, Catmull-Rom's
-    # took 8.6 s against 6.1 s (and `energy` 11.6 against 6.5 s).
+    # took 8.6 s against 6.1 s (and `energy` 11.6 against 6.5 s). The price: eager
+    # calls share their compiled ops across curve types, so a fresh session sampling
+    # all five types (orientation, velocity, acceleration) took 27.6 s against 20.8 s
+    # eager; XLA's faster-compiling options (`compiler_options`) gained ~10% here.
     def __call__(self, t: ArrayLike) -> Float[Array, "... 4"]:
         """Orientation at times `t` (any shape) -> `t.shape + (4,)`."""
         return _orientation(self, jnp.asarray(t, dtype=self.times.dtype))
