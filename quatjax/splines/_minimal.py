@@ -901,9 +901,16 @@ def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) ->
     """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`.
 
     At the optimum `g(x, theta) = grad_x J = 0`, so `dx = -H^-1 (dg/dtheta) dtheta`.
-    Both `H` (block tridiagonal) and `dg/dtheta` come from the `(22, 22)` Hessians
-    of the per-segment energies in the segment inputs `z = (x_i, x_i+1[:6], delta_i,
-    h_i)`; `H` is solved by block Thomas. Rejected: `optimistix.ImplicitAdjoint` on
+    `H` (block tridiagonal) is assembled from the closed-form `(18, 18)` Hessians of
+    the per-segment energies in their unknowns (`_segment_hessian`) and solved by
+    block Thomas; `(dg/dtheta) dtheta` is a jvp of the closed-form per-segment
+    gradients (`_segment_gradient`) in the segment inputs `z = (x_i, x_i+1[:6],
+    delta_i, h_i)`. Both came from `jax.hessian` of the segment energies `(22, 22)`
+    before; measured in alternating processes (2-core CPU), a jitted gradient through
+    the fit of 8 keys (with `compiler_options()`) compiled in 15.5-17.0 s against
+    18.8-19.5 s and ran in 2.2 against 4.7-6.3 ms (500 keys: 96 against 205 ms), an
+    eager `jax.grad` took 25.6-26.9 s against 28.1-33.3 s on its first call; the
+    gradients agree to 14 digits. Rejected: `optimistix.ImplicitAdjoint` on
     the whole residual function (probing Hessian-vector products of the complete
     problem), which gives the same numbers but took ~40 s to compile a gradient
     through the fit (measured: 8 keys, 2 CPU cores) against ~10 s here, and reverse
@@ -922,14 +929,14 @@ def _implicit_jvp(primals, tangents):
     deltas, ddeltas = jax.jvp(_key_deltas, (keys,), (dkeys,))
     h, dh = jnp.diff(times), jnp.diff(dtimes)
     z = _segment_inputs(xe, deltas, h)
-    hess = jax.vmap(jax.hessian(_segment_energy))(z)  # (n-1, 22, 22)
     dxe = jnp.where(mask, dfixed, 0.0)
     dz = _segment_inputs(dxe, ddeltas, dh)
-    dgz = jnp.einsum("sij,sj->si", hess, dz)  # d(grad_z E_s) at fixed x
+    # d(grad_u E_s) along dz at fixed free unknowns: a jvp of the closed-form gradient
+    dgz = jax.jvp(lambda z: _segment_gradient(z)[1], (z,), (dz,))[1]  # (n-1, 18)
     dg = free * _key_gradient(dgz, x.shape) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
-    unknowns = slice(0, _Z_RIGHT.stop)
-    dx = -block_thomas(*_key_hessian(hess[:, unknowns, unknowns], free, mask), dg)
+    hess = _segment_hessian(z, QUAD_ORDER)  # (n-1, 18, 18), in the unknowns
+    dx = -block_thomas(*_key_hessian(hess, free, mask), dg)
     return x, dx
 
 
