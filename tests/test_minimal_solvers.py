@@ -30,7 +30,17 @@ def test_float32():
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(c64)), rtol=1e-3)
 
 
-def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
+def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve(monkeypatch):
+    from quatjax.splines import _minimal
+
+    traces = []
+    solve_jaxopt = _minimal._solve_jaxopt
+
+    def spy(*args):
+        traces.append(type(args[2]).__name__)
+        return solve_jaxopt(*args)
+
+    monkeypatch.setattr(_minimal, "_solve_jaxopt", spy)
     times, keys = walk(6, 60, seed=6)
     ref = qs.fit_minimal_acceleration(times, keys)
     t = np.linspace(times[0], times[-1], 50)
@@ -47,6 +57,16 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve():
         times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=1000
     )
     np.testing.assert_allclose(lbfgs(t), ref(t), atol=1e-8)
+    # a new but equal jaxopt solver (jaxopt's dataclasses compare by identity) reuses
+    # the compiled fit; a different one compiles its own
+    again = qs.fit_minimal_acceleration(
+        times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-10), max_steps=1000
+    )
+    np.testing.assert_array_equal(again.coefficients, lbfgs.coefficients)
+    assert traces == ["LBFGS"], traces
+    short = jaxopt.LBFGS(fun=None, tol=1e-3)
+    qs.fit_minimal_acceleration(times, keys, solver=short, max_steps=1, throw=False)
+    assert traces == ["LBFGS", "LBFGS"], traces
 
 
 def test_vmap_and_filter_jit():

@@ -1133,6 +1133,8 @@ def fit_minimal_acceleration(
     # natural end: alpha = 0 is pinned; clamped end: omega is
     for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
         mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
+    if (type(solver).__module__ or "").startswith("jaxopt"):
+        solver = _ByFields(solver)
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
     alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
@@ -1342,8 +1344,39 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: 
     return x, result, {**stats, **static}
 
 
+class _ByFields:
+    """A jaxopt solver as a static argument of the compiled fit, equal by type and fields.
+
+    jaxopt's solvers are dataclasses with `eq=False`, hashed by identity: a fit given
+    a new `jaxopt.LBFGS(fun=None)` on every call recompiled on every call (17-21 s
+    each on 6 keys), where equal optimistix solvers (equinox modules) share one
+    program. Unhashable fields (arrays) compare by identity; the solver is kept, so
+    their ids stay theirs while a compiled program refers to them.
+    """
+
+    def __init__(self, solver):
+        self.solver = solver
+        items = []
+        for f in dataclasses.fields(solver):
+            value = getattr(solver, f.name)
+            try:
+                hash(value)
+            except TypeError:
+                value = ("id", id(value))
+            items.append((f.name, value))
+        self._key = (type(solver), tuple(items))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _ByFields) and self._key == other._key
+
+    def __hash__(self) -> int:
+        return hash(self._key)
+
+
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     """Solve from the unknowns `x0`; the solver sees `y = x / problem.scale`."""
+    if isinstance(solver, _ByFields):
+        solver = solver.solver
     scale = problem.scale
     if solver is None:
         solver = default_solver(x0.dtype)
