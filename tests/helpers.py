@@ -1,10 +1,18 @@
 """Shared samplers and comparison helpers for the tests."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quatjax import splines as qs
+
 BATCH_SHAPES = [(), (1,), (3, 1, 2, 1)]
+
+# `jax.jit` with the fit's compiler options, for the tests' heavy compiled oracles: the
+# same results, compiled in ~0.6x the time.
+jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
 
 
 def random_quats(rng: np.random.Generator, shape=(), dtype=np.float64) -> np.ndarray:

@@ -1,7 +1,5 @@
 """The minimal-acceleration fit: exact answers, optimality, C2, robustness, gradients."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,6 +14,7 @@ from quatjax import splines as qs
 from quatjax.splines import _minimal as m
 from quatjax.splines._curve import AbstractCurve
 
+from .helpers import jit_with_options as jit
 from .test_splines import walk
 
 Z_ANGLES = np.array([0.0, 1.0, 0.5, 2.0])
@@ -213,9 +212,8 @@ def test_ten_thousand_keys():
 # Compiled (with the fit's compiler options) once per dtype for the parametrised tests
 # below: eagerly, each op of the forward-mode Jacobian was dispatched on its own (~19 s
 # per dtype, against ~4 s compiled).
-_jit = functools.partial(jax.jit, compiler_options=qs.compiler_options())
-_forward_jacobian = _jit(jax.vmap(jax.jacfwd(m._one_segment)))
-_segment_jacobian = _jit(m._segment_jacobian)
+_forward_jacobian = jit(jax.vmap(jax.jacfwd(m._one_segment)))
+_segment_jacobian = jit(m._segment_jacobian)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
@@ -270,6 +268,6 @@ def test_euler_lagrange_residual_equals_the_jvp_tower():
         return lambda u: jax.jvp(f, (u,), (ones,))[1]
 
     # compiled: eagerly, the tower's ops are dispatched one by one (~30 s)
-    expected = _jit(lambda s: d(d(d(body_w)))(s) + jnp.cross(body_w(s), d(d(body_w))(s)))(s)
+    expected = jit(lambda s: d(d(d(body_w)))(s) + jnp.cross(body_w(s), d(d(body_w))(s)))(s)
     got = c.euler_lagrange_residual(s)
     np.testing.assert_allclose(got, expected, atol=1e-8 * float(jnp.abs(expected).max()))

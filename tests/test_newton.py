@@ -17,17 +17,17 @@ from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import _step_model_change, block_matvec
 from quatjax.splines._so3 import coefficient_derivatives, coefficient_table, coefficients
 
+from .helpers import jit_with_options as jit
 from .test_splines import walk
 
 
 def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
-    return m._segment_energy(jnp.concatenate([u, z[18:]]), order)
+    r = m._one_segment(jnp.concatenate([u, z[18:]]), order)
+    return 0.5 * jnp.sum(r * r)
 
 
 # jitted once per module, so that the parametrised tests share their compilations, with
 # the fit's compiler options (the same results, compiled in ~0.6x the time)
-OPTIONS = qs.compiler_options()
-jit = functools.partial(jax.jit, compiler_options=OPTIONS)
 _alpha_hessian = jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
 _closed_alpha_hessian = jit(m._node_alpha_hessian)
 _alpha_gradient = jit(jax.vmap(jax.grad(lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2))))
@@ -284,7 +284,7 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
     rng = np.random.default_rng(9)
     dk, dv = (jnp.asarray(rng.normal(size=a.shape)) for a in (keys, rates))
     # jitted with the fit's compiler options: 21 s to compile against 35 s eagerly
-    jvp = jax.jit(lambda k, v: jax.jvp(total, (k, v), (dk, dv))[1], compiler_options=OPTIONS)
+    jvp = jit(lambda k, v: jax.jvp(total, (k, v), (dk, dv))[1])
     slope = jvp(keys, rates)
     eps = 1e-6
     diff = total(keys + eps * dk, rates + eps * dv) - total(keys - eps * dk, rates - eps * dv)

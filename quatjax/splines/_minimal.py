@@ -891,11 +891,6 @@ def _segment_inputs(x: Array, deltas: Array, h: Array) -> Array:
     return jnp.concatenate([x[:-1], x[1:, :6], deltas, h[:, None]], axis=-1)
 
 
-def _segment_energy(z: Array, order: int = QUAD_ORDER) -> Array:
-    r = _one_segment(z, order)
-    return 0.5 * jnp.sum(r * r)
-
-
 @jax.custom_jvp
 def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
     """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`.
@@ -1133,7 +1128,7 @@ def fit_minimal_acceleration(
     # natural end: alpha = 0 is pinned; clamped end: omega is
     for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
         mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
-    if (type(solver).__module__ or "").startswith("jaxopt"):
+    if _is_jaxopt(solver):
         solver = _ByFields(solver)
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
     alone = _compiled_on_its_own()
@@ -1344,6 +1339,10 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: 
     return x, result, {**stats, **static}
 
 
+def _is_jaxopt(solver) -> bool:
+    return (type(solver).__module__ or "").startswith("jaxopt")
+
+
 class _ByFields:
     """A jaxopt solver as a static argument of the compiled fit, equal by type and fields.
 
@@ -1380,8 +1379,7 @@ def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     scale = problem.scale
     if solver is None:
         solver = default_solver(x0.dtype)
-    module = type(solver).__module__ or ""
-    if module.startswith("jaxopt"):
+    if _is_jaxopt(solver):
         y, result, stats = _solve_jaxopt(problem, x0 / scale, solver, max_steps, throw)
         return y * scale, result, stats
     y0 = x0 / scale
