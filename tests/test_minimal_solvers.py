@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import jaxopt
 import numpy as np
 import optimistix as optx
+import pytest
 
 import quatjax as qj
 from quatjax import splines as qs
@@ -36,8 +37,13 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve(monkeypatch):
     traces = []
     solve_jaxopt = _minimal._solve_jaxopt
 
+    class Traced(Exception):
+        pass
+
     def spy(*args):
         traces.append(type(args[2]).__name__)
+        if len(traces) > 1:  # a second trace: enough to show it is not reused, and
+            raise Traced  # its compilation (~15 s) would show nothing more
         return solve_jaxopt(*args)
 
     monkeypatch.setattr(_minimal, "_solve_jaxopt", spy)
@@ -64,8 +70,8 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve(monkeypatch):
     )
     np.testing.assert_array_equal(again.coefficients, lbfgs.coefficients)
     assert traces == ["LBFGS"], traces
-    short = jaxopt.LBFGS(fun=None, tol=1e-3)
-    qs.fit_minimal_acceleration(times, keys, solver=short, max_steps=1, throw=False)
+    with pytest.raises(Traced):
+        qs.fit_minimal_acceleration(times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-3))
     assert traces == ["LBFGS", "LBFGS"], traces
 
 
