@@ -4,7 +4,8 @@ For each N and dtype, every op runs jitted in quatjax and, in the same process o
 the same data, in numpy-quaternion, SciPy (`Rotation`), jaxlie and fastquat where
 they have it; the floor is a jitted `a + b` over the same bytes (two `(N, 4)`
 arrays in, one out). Times are medians; ratios are to the floor. Also: the
-dispatch cost of one jitted single-quaternion op against SciPy's per-call cost,
+dispatch cost of one single-quaternion op (jitted and eager) against SciPy's per-call cost
+(`--dispatch` reruns only that and keeps the rest of `ops.json`),
 compile times, and (unless `--no-splines`) curve sampling and minimal-acceleration
 fitting against SciPy's `RotationSpline` (the functions of `benchmarks/splines.py`,
 which has the full spline benchmark: 10^4 keys, batches, energies, motion capture).
@@ -251,6 +252,8 @@ def dispatch_overhead(repeat: int = 2000):
 
     return {
         "quatjax_jit_multiply_us": per_call(lambda: jax.block_until_ready(mul(p, q))),
+        # an eager call: the op's own compiled program (`_base.compiled_op`)
+        "quatjax_eager_multiply_us": per_call(lambda: jax.block_until_ready(qj.multiply(p, q))),
         "scipy_compose_us": per_call(lambda: rp * rq),
         "scipy_from_quat_compose_as_quat_us": per_call(
             lambda: (R.from_quat(np.asarray(p), scalar_first=True) * rq).as_quat()
@@ -282,12 +285,21 @@ def main() -> None:
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--markdown", action="store_true", help="print the tables of the last run")
+    parser.add_argument(
+        "--dispatch", action="store_true", help="rerun the one-quaternion timings only"
+    )
     parser.add_argument("--no-splines", action="store_true", help="skip sampling and fitting")
     parser.add_argument("--ops", nargs="+", choices=OPS, default=list(OPS), help="ops to time")
     parser.add_argument(
         "--merge", nargs="+", metavar="JSON", help="merge the rows of earlier runs into ops.json"
     )
     args = parser.parse_args()
+    if args.dispatch:
+        with open(os.path.join(HERE, "results", "ops.json")) as f:
+            results = json.load(f)
+        results["dispatch"] = dispatch_overhead()
+        save(results)
+        args.markdown = True
     if args.merge:
         runs = []
         for path in args.merge:
@@ -378,10 +390,12 @@ def markdown(results) -> str:
     if "dispatch" not in results:
         return "\n".join(lines)
     d = results["dispatch"]
+    eager = d.get("quatjax_eager_multiply_us")
+    eager_text = "" if eager is None else f" (an eager call {eager:.1f} us)"
     lines.append(
-        f"\nOne quaternion: jitted `multiply` {d['quatjax_jit_multiply_us']:.1f} us per call; "
-        f"SciPy `Rotation.__mul__` {d['scipy_compose_us']:.1f} us, with `from_quat`/`as_quat` "
-        f"{d['scipy_from_quat_compose_as_quat_us']:.1f} us."
+        f"\nOne quaternion: jitted `multiply` {d['quatjax_jit_multiply_us']:.1f} us per call"
+        f"{eager_text}; SciPy `Rotation.__mul__` {d['scipy_compose_us']:.1f} us, with "
+        f"`from_quat`/`as_quat` {d['scipy_from_quat_compose_as_quat_us']:.1f} us."
     )
     c = results["compile_s"]
     lines.append(

@@ -25,7 +25,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
-from ._base import Quaternion, Scalar, broadcast_batch, check_last, safe_sqrt, same_dtype
+from ._base import (
+    Quaternion,
+    Scalar,
+    broadcast_batch,
+    check_last,
+    compiled_op,
+    safe_sqrt,
+    same_dtype,
+)
 
 
 def _split(q: Array):
@@ -81,6 +89,7 @@ def _pair(p: ArrayLike, q: ArrayLike, names=("p", "q")) -> tuple[Array, Array]:
     return p, q
 
 
+@compiled_op()
 def multiply(p: ArrayLike, q: ArrayLike) -> Quaternion:
     """Hamilton product `p q`.
 
@@ -96,6 +105,7 @@ def multiply(p: ArrayLike, q: ArrayLike) -> Quaternion:
     return _mul(p, q)
 
 
+@compiled_op()
 def conjugate(q: ArrayLike) -> Quaternion:
     """Conjugate `q* = (w, -x, -y, -z)`; the inverse rotation for unit `q`."""
     return _conj(check_last(q, 4, "q"))
@@ -109,6 +119,7 @@ def _norm2(q: Array) -> Array:
     return out
 
 
+@compiled_op()
 def norm(q: ArrayLike) -> Scalar:
     """Euclidean norm `|q| = sqrt(w^2 + x^2 + y^2 + z^2)`, `(...,)`.
 
@@ -117,18 +128,21 @@ def norm(q: ArrayLike) -> Scalar:
     return safe_sqrt(_norm2(check_last(q, 4, "q")))
 
 
+@compiled_op()
 def normalize(q: ArrayLike) -> Quaternion:
     """`q / |q|`. A zero quaternion has no direction and gives NaN."""
     q = check_last(q, 4, "q")
     return q * jax.lax.rsqrt(_norm2(q))[..., None]
 
 
+@compiled_op()
 def inverse(q: ArrayLike) -> Quaternion:
     """Multiplicative inverse `q^-1 = q* / |q|^2`, for any non-zero quaternion."""
     q = check_last(q, 4, "q")
     return _conj(q) / _norm2(q)[..., None]
 
 
+@compiled_op()
 def dot(p: ArrayLike, q: ArrayLike) -> Scalar:
     """Four-dimensional dot product `p . q`; `cos(theta/2)` of the relative rotation."""
     p, q = _pair(p, q)

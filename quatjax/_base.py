@@ -6,6 +6,12 @@ first: `[w, x, y, z]` = `w + x i + y j + z k`, Hamilton algebra (`ij = k`).
 
 from __future__ import annotations
 
+import functools
+import inspect
+from collections.abc import Callable
+from typing import TypeVar
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -14,6 +20,52 @@ Quaternion = Float[Array, "*batch 4"]  # (w, x, y, z), Hamilton, scalar first
 Vector = Float[Array, "*batch 3"]
 Matrix = Float[Array, "*batch 3 3"]
 Scalar = Float[Array, "*batch"]
+
+
+_F = TypeVar("_F", bound=Callable)
+
+# Arguments that `jax.jit` takes as they are; anything else (a list, a string, an
+# object) sends the call down the eager path, where `as_float` converts it or names it.
+_ARRAY_LIKE = (jax.Array, np.ndarray, np.generic, bool, int, float, complex)
+_STATIC = (str, bool, int, np.bool_, np.integer)
+
+
+def compiled_op(*static: str) -> Callable[[_F], _F]:
+    """Run a public op as one compiled program (`jax.jit`) when it is called eagerly.
+
+    Eagerly, JAX dispatches an op's few dozen primitives one by one, each compiled
+    on its first use. On 100 quaternions (float64, 2-core CPU, fresh processes): a
+    first `multiply` 0.45 s and later calls 3.9 ms op by op, 0.08-0.11 s and 27 us
+    compiled; `slerp` 1.6-1.7 s / 5.1 ms against 0.25-0.34 s / 0.24-0.29 ms;
+    `from_matrix` 1.1 s / 200 ms (its `lax.cond` traced both branches anew on every
+    call) against 0.35-0.39 s / 44-60 us. Inside the caller's `jit`, `vmap` or
+    `grad` the op is inlined into the caller's program (`inline=True`), as if
+    undecorated; its trace is cached by shapes there too.
+
+    `static` names the parameters that select code rather than carry data (`seq`,
+    `degrees`, `shortest`, `axis`); they must be hashable. A call with other
+    arguments than arrays and numbers (lists, say) runs eagerly, as before.
+    """
+
+    def decorate(fn: _F) -> _F:
+        jitted = jax.jit(fn, static_argnames=static, inline=True)
+        signature = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            bound = signature.bind(*args, **kwargs)
+            for name, value in bound.arguments.items():
+                if name in static:
+                    ok = isinstance(value, _STATIC)
+                else:
+                    ok = value is None or isinstance(value, _ARRAY_LIKE)
+                if not ok:
+                    return fn(*args, **kwargs)
+            return jitted(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
 
 
 def as_float(x: ArrayLike, name: str) -> Array:

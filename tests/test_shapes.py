@@ -108,3 +108,90 @@ def test_matrix_euler_batch(shape):
     assert qj.from_matrix(m).shape == shape + (4,)
     assert qj.from_euler(qj.to_euler(q, "xyz"), "xyz").shape == shape + (4,)
     assert qj.mean(random_quats(rng, (4,) + shape)).shape == shape + (4,)
+
+
+def _public_op_calls(rng, dtype):
+    """One call of every public op that `_base.compiled_op` decorates: name -> (op, args)."""
+    p, q = (random_quats(rng, (5,), dtype) for _ in range(2))
+    u, v = (random_vectors(rng, (5,), dtype=dtype) for _ in range(2))
+    t = rng.uniform(size=5).astype(dtype)
+    m = np.asarray(qj.to_matrix(p))
+    return {
+        "multiply": (qj.multiply, (p, q)),
+        "conjugate": (qj.conjugate, (p,)),
+        "norm": (qj.norm, (p,)),
+        "normalize": (qj.normalize, (2 * p,)),
+        "inverse": (qj.inverse, (p,)),
+        "dot": (qj.dot, (p, q)),
+        "to_matrix": (qj.to_matrix, (p,)),
+        "from_matrix": (qj.from_matrix, (m,)),
+        "from_euler": (qj.from_euler, (u, "ZXY", True)),
+        "to_euler": (qj.to_euler, (p, "xyz")),
+        "from_xyzw": (qj.from_xyzw, (p,)),
+        "to_xyzw": (qj.to_xyzw, (p,)),
+        "exp": (qj.exp, (p,)),
+        "log": (qj.log, (p,)),
+        "power": (qj.power, (p, t)),
+        "from_rotvec": (qj.from_rotvec, (u,)),
+        "to_rotvec": (qj.to_rotvec, (p,)),
+        "angle": (qj.angle, (p,)),
+        "distance": (qj.distance, (p, q)),
+        "from_axis_angle": (qj.from_axis_angle, (u, t)),
+        "to_axis_angle": (qj.to_axis_angle, (p,)),
+        "lerp": (qj.lerp, (p, q, t)),
+        "nlerp": (qj.nlerp, (p, q, t, False)),
+        "slerp": (qj.slerp, (p, q, 0.3)),
+        "rotate": (qj.rotate, (p, v)),
+        "canonicalize": (qj.canonicalize, (-p,)),
+        "from_two_vectors": (qj.from_two_vectors, (u, v)),
+        "mean": (qj.mean, (p, t, 0)),
+        "align_vectors": (qj.align_vectors, (u, v)),
+    }
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_eager_calls_run_one_compiled_program(dtype):
+    """An eager call of a public op runs it as one compiled program (`compiled_op`):
+    equal to its op-by-op evaluation (the undecorated `__wrapped__`), no trace or
+    compilation when called again with equal shapes, and inlined under `jit`."""
+    calls = _public_op_calls(np.random.default_rng(3), dtype)
+    decorated = {n for n in dir(qj) if hasattr(getattr(qj, n), "__wrapped__")}
+    assert decorated == set(calls), decorated ^ set(calls)
+    tol = 1e-5 if dtype == np.float32 else 1e-13
+    for op, args in calls.values():
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(a, b, atol=tol, rtol=0),
+            op(*args),
+            op.__wrapped__(*args),
+        )
+    events = []
+
+    def listen(event, duration, **kwargs):
+        events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        for op, args in calls.values():
+            jax.block_until_ready(op(*args))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    compiling = [e for e in events if e.startswith("/jax/core/compile/")]
+    assert not compiling, compiling
+    p, q = calls["multiply"][1]
+    jaxpr = jax.make_jaxpr(lambda a, b: qj.slerp(qj.multiply(a, b), b, 0.3))(p, q)
+    nested = {e.params.get("name") for e in jaxpr.eqns if e.primitive.name in ("pjit", "jit")}
+    assert not nested & {"slerp", "multiply"}, nested
+
+
+def test_eager_calls_with_lists_and_bad_arguments():
+    # lists, tuples and other non-arrays take the eager path: converted, or named in the error
+    np.testing.assert_allclose(
+        qj.multiply([1.0, 0.0, 0.0, 0.0], (0.0, 1.0, 0.0, 0.0)),
+        qj.multiply(jnp.asarray([1.0, 0, 0, 0]), jnp.asarray([0.0, 1, 0, 0])),
+    )
+    with pytest.raises(ValueError, match="`q` must be an array of numbers"):
+        qj.conjugate("wxyz")
+    with pytest.raises(ValueError, match="`seq` must be three axes"):
+        qj.to_euler(jnp.asarray([1.0, 0, 0, 0]), ["x", "y", "z"])
+    with pytest.raises(ValueError, match="`q` must have shape"):
+        qj.log(jnp.ones(3))  # a shape error at trace time, as before
