@@ -1,4 +1,6 @@
-"""`quatjax fit` driven as a subprocess: the bundled example, CSV and BVH input, errors."""
+"""`quatjax fit`: the bundled example, CSV and BVH input as subprocesses (`python -m
+quatjax`), and its errors in this process (`_cli.main`; each subprocess pays ~2-3 s to
+start Python and import JAX) but for one, which checks the process's exit status."""
 
 import os
 import subprocess
@@ -9,6 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation as R
 
 from quatjax import io
+from quatjax._cli import main
 
 
 def run(args, cwd):
@@ -21,6 +24,17 @@ def run(args, cwd):
         env=env,
         timeout=600,
     )
+
+
+def run_here(args, cwd, monkeypatch, capsys):
+    """`main(args)` in `cwd`: `(exit status, stdout, stderr)`; argparse's errors exit."""
+    monkeypatch.chdir(cwd)
+    try:
+        code = main(args)
+    except SystemExit as stop:
+        code = stop.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
 
 
 def read_samples(path):
@@ -100,18 +114,18 @@ CSV_ERRORS = {
 
 
 @pytest.mark.parametrize("text", list(CSV_ERRORS))
-def test_bad_csv_exits_2_and_writes_nothing(tmp_path, text):
+def test_bad_csv_exits_2_and_writes_nothing(tmp_path, text, monkeypatch, capsys):
     (tmp_path / "k.csv").write_text(text)
     (tmp_path / "old.csv").write_text("keep me")
-    p = run(["fit", "k.csv", "--out", "old.csv"], tmp_path)
-    assert p.returncode == 2
+    code, _, err = run_here(["fit", "k.csv", "--out", "old.csv"], tmp_path, monkeypatch, capsys)
+    assert code == 2
     for part in CSV_ERRORS[text]:
-        assert part in p.stderr, p.stderr
+        assert part in err, err
     assert (tmp_path / "old.csv").read_text() == "keep me"
     assert sorted(os.listdir(tmp_path)) == ["k.csv", "old.csv"]
 
 
-def test_other_errors_exit_2(tmp_path):
+def test_other_errors_exit_2(tmp_path, monkeypatch, capsys):
     bvh = io.example_path("mocap/mocapbank_clip.bvh")
     cases = [
         (["fit", bvh, "--joint", "Tail"], "unknown joint 'Tail'"),
@@ -121,7 +135,11 @@ def test_other_errors_exit_2(tmp_path):
         (["fit", "--method", "cubic"], "invalid choice"),
     ]
     for args, message in cases:
-        p = run(args, tmp_path)
-        assert p.returncode == 2, (args, p.stderr)
-        assert message in p.stderr, (args, p.stderr)
+        code, _, err = run_here(args, tmp_path, monkeypatch, capsys)
+        assert code == 2, (args, err)
+        assert message in err, (args, err)
+    # and as the process's exit status
+    p = run(["fit", "missing.csv"], tmp_path)
+    assert p.returncode == 2, p.stderr
+    assert "missing.csv: no such file" in p.stderr, p.stderr
     assert os.listdir(tmp_path) == []
