@@ -43,8 +43,9 @@ def compiled_op(*static: str) -> Callable[[_F], _F]:
     undecorated; its trace is cached by shapes there too.
 
     `static` names the parameters that select code rather than carry data (`seq`,
-    `degrees`, `shortest`, `axis`); they must be hashable. A call with other
-    arguments than arrays and numbers (lists, say) runs eagerly, as before.
+    `degrees`, `shortest`, `axis`): strings, bools or integers, static arguments of
+    the `jit`. A call with anything else there, or with other than arrays, numbers
+    or `None` for the data (lists, say), runs op by op, as before.
     """
 
     def decorate(fn: _F) -> _F:
