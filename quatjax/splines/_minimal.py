@@ -1477,9 +1477,9 @@ def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: b
     with jax.numpy_dtype_promotion("standard"):
         x, state = solver.run(y0.reshape(-1), problem)
     x = x.reshape(shape)
-    grad = _newton_gradient(x, problem)[1]
+    f, grad = _newton_gradient(x, problem)  # f: the scaled objective, its residuals once
     tol = 1e-6 if y0.dtype == jnp.float64 else 1e-3
-    ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(problem.scaled_objective(x)))
+    ok = jnp.max(jnp.abs(grad)) <= tol * (1.0 + jnp.abs(f))
     result = optx.RESULTS.where(
         ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached
     )
