@@ -86,6 +86,38 @@ def _check_output(path: str | None, what: str) -> str | None:
     return None
 
 
+def _default_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.environ.get("QUATJAX_CACHE_DIR") or os.path.join(base, "quatjax")
+
+
+def _use_cache(folder: str) -> None:
+    """Keep compiled programs in JAX's persistent compilation cache under `folder`.
+
+    A run compiles the fit and its sampling (~5 s of a ~7-9 s run of the bundled
+    example on a 2-core CPU); a later run with equal shapes loads them. Left alone
+    where JAX already has a cache (`JAX_COMPILATION_CACHE_DIR`); a folder that cannot
+    be created only turns the cache off. JAX keeps programs that took at least a
+    second to compile; with `filelock` installed (the `cli` extra), the least recently
+    used ones go beyond 512 MiB.
+    """
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as err:
+        print(f"(no compilation cache: {err})", file=sys.stderr)
+        return
+    jax.config.update("jax_compilation_cache_dir", folder)
+    try:  # JAX needs filelock to enforce a size
+        import filelock  # noqa: F401
+    except ImportError:
+        return
+    jax.config.update("jax_compilation_cache_max_size", 512 * 2**20)
+
+
 def _fit_all(times, keys, method: str, progress: bool):
     """Curves for every row of `keys` `(joints, n, 4)`: batches of equal-length fits, vmapped."""
     import equinox as eqx
@@ -107,15 +139,21 @@ def _fit_all(times, keys, method: str, progress: bool):
         return eqx.tree_at(lambda c: c.stats, c, {}) if hasattr(c, "stats") else c
 
     n_curves = keys.shape[0]
-    # XLA options that compile the minimal-acceleration fit ~40% faster on CPU
-    options = qs.compiler_options()
+
+    def compiled(f):
+        # The minimal-acceleration fit, called eagerly (or under an eager vmap), compiles
+        # its own program, with `compiler_options()` and without host callbacks, which
+        # the persistent cache (`_use_cache`) keeps for the next run; the other curves
+        # are compiled here, with those options.
+        if method == "minimal":
+            return f
+        return eqx.filter_jit(f, compiler_options=qs.compiler_options())
+
     if n_curves == 1:  # no vmap: a smaller program to compile
-        c = eqx.filter_jit(fit_one, compiler_options=options)(
-            jnp.asarray(times), jnp.asarray(keys[0])
-        )
+        c = compiled(fit_one)(jnp.asarray(times), jnp.asarray(keys[0]))
         return jax.tree_util.tree_map(lambda leaf: leaf[None], c)
     batch = min(n_curves, 8)
-    fit = eqx.filter_jit(jax.vmap(fit_one, in_axes=(None, 0)), compiler_options=options)
+    fit = compiled(jax.vmap(fit_one, in_axes=(None, 0)))
     bar = _Progress(n_curves, f"fitting {n_curves} curve(s)", progress and n_curves > 1)
     t = jnp.asarray(times)
     curves = []
@@ -223,6 +261,8 @@ def fit_command(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if not args.no_cache:
+        _use_cache(args.cache_dir or _default_cache_dir())
     import jax.numpy as jnp
 
     t0 = time.perf_counter()
@@ -294,6 +334,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument(
         "--joint", metavar="NAME", help="BVH only: fit this joint (default: every joint)"
     )
+    fit.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        help="keep compiled programs here for later runs (default: $QUATJAX_CACHE_DIR, "
+        "else $XDG_CACHE_HOME/quatjax or ~/.cache/quatjax; JAX_COMPILATION_CACHE_DIR wins)",
+    )
+    fit.add_argument("--no-cache", action="store_true", help="keep no compiled programs")
     fit.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return parser
 

@@ -18,9 +18,9 @@ def pytest_configure(config):
     the notebooks' kernels and the CLI's subprocesses (which all inherit the
     environment) reuse each other's compiled programs of equal shapes: eager ops and
     curve evaluations, the primitives of eager derivative towers (the tutorials ran
-    in 240 s of worker time instead of 418 s in one pair of runs). Programs with host
-    callbacks (the fit's checks) are never cached. A user's own
-    `JAX_COMPILATION_CACHE_DIR` is left alone.
+    in 240 s of worker time instead of 418 s in one pair of runs), eager fits. Programs
+    with host callbacks (a fit's `equinox.error_if` checks inside a `jit`) are never
+    cached. A user's own `JAX_COMPILATION_CACHE_DIR` is left alone.
     """
     if hasattr(config, "workerinput") or "JAX_COMPILATION_CACHE_DIR" in os.environ:
         return

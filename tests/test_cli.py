@@ -14,8 +14,11 @@ from quatjax import io
 from quatjax._cli import main
 
 
-def run(args, cwd):
+def run(args, cwd, own_cache=False):
+    """`python -m quatjax ARGS` in `cwd`; `own_cache`: without the suite's JAX cache."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
+    if own_cache:
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
     return subprocess.run(
         [sys.executable, "-m", "quatjax", *args],
         cwd=cwd,
@@ -46,8 +49,11 @@ def read_samples(path):
 
 
 def test_default_run_fits_the_bundled_example(tmp_path):
-    p = run(["fit"], tmp_path)
+    p = run(["fit", "--cache-dir", str(tmp_path / "cache")], tmp_path, own_cache=True)
     assert p.returncode == 0, p.stderr
+    # the fit's program (~3 s to compile; JAX keeps those of 1 s or more) for the next run
+    kept = os.listdir(tmp_path / "cache")
+    assert any("_deferred_fit" in f for f in kept), kept
     for word in ("8 keys", "energy J =", "max angular speed", "time taken"):
         assert word in p.stdout
     header, s = read_samples(tmp_path / "example_fit.csv")
@@ -71,11 +77,10 @@ def test_csv_xyzw_and_options(tmp_path):
     q = R.random(6, random_state=rng).as_quat()  # x, y, z, w
     lines = ["t,x,y,z,w"] + [f"{0.4 * i},{a},{b},{c},{d}" for i, (a, b, c, d) in enumerate(q)]
     (tmp_path / "k.csv").write_text("\n".join(lines) + "\n")
-    p = run(
-        ["fit", "k.csv", "--method", "squad", "--rate", "50", "--out", "o.csv", "--no-plot"],
-        tmp_path,
-    )
+    args = ["fit", "k.csv", "--method", "squad", "--rate", "50", "--out", "o.csv", "--no-plot"]
+    p = run([*args, "--no-cache", "--cache-dir", "unused"], tmp_path, own_cache=True)
     assert p.returncode == 0, p.stderr
+    assert not (tmp_path / "unused").exists()
     _, s = read_samples(tmp_path / "o.csv")
     assert s.shape == (101, 8)  # 2 s at 50 Hz
     key = np.roll(q, 1, axis=-1)  # w, x, y, z

@@ -87,6 +87,11 @@ def test_vmap_and_filter_jit():
         )
     c = eqx.filter_jit(qs.fit_minimal_acceleration)(times[0], keys[0])
     np.testing.assert_allclose(c(t), out[0], atol=1e-10)
+    # the eager vmap's checks are raised after its program: if any member's input is bad
+    bad = times.copy()
+    bad[2, 3] = bad[2, 2]
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
+        jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(t))(bad, keys)
 
 
 def test_gradients_by_implicit_differentiation_match_differences():
@@ -129,7 +134,7 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     options = qs.compiler_options()
     assert options == _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
     assert qs.compiler_options("gpu") == {}  # none known to help there
-    assert _minimal._top_level_fit("cpu") is not _minimal._fit  # what eager calls take
+    assert _minimal._top_level_fit("cpu").compiler_options == options  # what eager calls take
     times, keys = walk(6, 80, seed=3)
     eager = qs.fit_minimal_acceleration(times, keys)
     fit = jax.jit(
@@ -158,7 +163,35 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     _minimal._top_level_fit.cache_clear()
     try:
         assert qs.compiler_options() == {}
-        assert _minimal._top_level_fit("cpu") is _minimal._fit  # (the plain jit)
+        assert _minimal._top_level_fit("cpu").compiler_options == {}
     finally:
         _minimal._accepted_options.cache_clear()
         _minimal._top_level_fit.cache_clear()
+
+
+def test_eager_fit_program_is_found_again_by_the_persistent_cache(caplog):
+    """An eager fit's program has no host callbacks (its checks are raised after it
+    returns), so JAX's persistent compilation cache finds it again; a callback's
+    address in a program makes every new trace of it a cache miss."""
+    from quatjax.splines import _minimal
+
+    times, keys = walk(6, 80, seed=3)  # the shapes of the options test above
+    args = (jnp.asarray(times), jnp.asarray(keys), np.zeros((6, _minimal.BLOCK), bool))
+    args += (jnp.zeros(3), jnp.zeros(3), None, 256, True)
+    eager = _minimal._top_level_fit(jax.default_backend()).program.lower(*args).as_text()
+    assert "callback" not in eager
+    assert "callback" in _minimal._fit.lower(*args).as_text()  # error_if inside a jit
+    if not jax.config.jax_compilation_cache_dir:
+        pytest.skip("no persistent compilation cache (the suite's conftest sets one)")
+    first = qs.fit_minimal_acceleration(times, keys)  # compiled here, or loaded
+    # a new trace, lowering and compilation of everything, as in a new process
+    jax.clear_caches()
+    _minimal._top_level_fit.cache_clear()
+    with caplog.at_level("DEBUG", logger="jax._src.compiler"):
+        again = qs.fit_minimal_acceleration(times, keys)
+    hits = [r.getMessage() for r in caplog.records if "cache hit" in r.getMessage()]
+    assert any("_deferred_fit" in m for m in hits), hits  # loaded, not compiled
+    np.testing.assert_array_equal(again.coefficients, first.coefficients)
+    # bad input still raises after the program, with the check's message
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`keys` must be non-zero"):
+        qs.fit_minimal_acceleration(times, np.zeros((6, 4)))

@@ -176,8 +176,11 @@ def _check_frame(frame: str) -> None:
         raise ValueError(f"`frame` must be 'world' or 'body', got {frame!r}.")
 
 
-def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys")):
-    """Validate `(times, keys)`: shapes at trace time, strictly increasing times at run time."""
+def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"), check=None):
+    """Validate `(times, keys)`: shapes at trace time, strictly increasing times at run time.
+
+    `check(x, pred, message)` makes the run-time check (default `equinox.error_if`).
+    """
     tn, kn = names
     keys = as_float(keys, kn)
     if keys.ndim != 2 or keys.shape[-1] != 4:
@@ -194,7 +197,7 @@ def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"))
         )
     if keys.shape[0] < 2:
         raise ValueError(f"A curve needs at least 2 keys, got {keys.shape[0]}.")
-    times = eqx.error_if(
+    times = (check or eqx.error_if)(
         times,
         jnp.any(jnp.diff(times) <= 0) | jnp.any(~jnp.isfinite(times)),
         f"`{tn}` must be finite and strictly increasing.",

@@ -1106,9 +1106,11 @@ def fit_minimal_acceleration(
 
     An eager call (or one under eager `jax.vmap`s) runs one compiled program, cached
     by shapes, dtypes and options, and compiled with `compiler_options()` (on CPU:
-    ~40% less compile time). Under your own `jax.jit` the fit compiles as part of
-    your program: pass `compiler_options=quatjax.splines.compiler_options()` there
-    for the same gain.
+    ~40% less compile time); its checks are raised after it returns, so it has no
+    host callbacks and JAX's persistent compilation cache, where you enable one,
+    keeps it for later processes. Under your own `jax.jit` the fit compiles as part
+    of your program: pass `compiler_options=quatjax.splines.compiler_options()`
+    there for the same gain.
 
     **Returns:** a `MinimalAcceleration` curve.
     """
@@ -1197,27 +1199,88 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
 
 @functools.cache
 def _top_level_fit(backend: str):
-    """`_fit`, compiled with `compiler_options(backend)` where there are any."""
+    """The fit as one program compiled with `compiler_options(backend)`, its run-time
+    checks raised after it returns (`_deferred_fit`)."""
     options = compiler_options(backend)
-    # A program that calls `_fit`, so that the trace of `_fit` (~1-2 s) is shared
-    # with fits under `jit` and `vmap` of the same shapes (jax caches it per jit).
-    return eqx.filter_jit(_call_fit, compiler_options=options) if options else _fit
+    program = eqx.filter_jit(_deferred_fit, **({"compiler_options": options} if options else {}))
+
+    def fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
+        curve, failed, index = program(times, keys, mask, v0, v1, solver, max_steps, throw)
+        # The checks the program made, raised here (eagerly, each ~0.2 ms, ~40 ms on a
+        # first call): by `equinox`, so that `EQX_ON_ERROR` applies as inside a
+        # program and a vmapped batch raises if any member failed.
+        curve = eqx.branched_error_if(curve, failed, index, _INPUT_CHECKS)
+        if throw and _is_jaxopt(solver):
+            curve = eqx.error_if(curve, curve.result != optx.RESULTS.successful, _JAXOPT_FAILED)
+        elif throw:  # optimistix's message for its result, as `throw=True` gives it
+            curve = curve.result.error_if(curve, curve.result != optx.RESULTS.successful)
+        return curve
+
+    fit.program, fit.compiler_options = program, options
+    return fit
 
 
-def _call_fit(*args):
-    return _fit(*args)
+_INPUT_CHECKS = (
+    "`times` must be finite and strictly increasing.",  # `check_times_keys`
+    "`keys` must be finite (no NaN).",
+    "`keys` must be non-zero quaternions.",
+    "`start_velocity` must be finite.",
+    "`end_velocity` must be finite.",
+)
+_JAXOPT_FAILED = "The jaxopt solver did not converge: the energy gradient is not zero."
+
+
+def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
+    """`_fit` with the input checks returned instead of raised, and the solve's result
+    left to the caller: `(curve, failed, index)`, `_INPUT_CHECKS[index]` the first
+    failed check where `failed`.
+
+    `equinox.error_if` raises through a host callback, whose address is part of the
+    compiled program: JAX's persistent compilation cache (`jax_compilation_cache_dir`)
+    then never finds the program again in a new process. Without callbacks, a first
+    eager fit of 10 keys in a new process took 1.6-2.1 s from a warm cache (trace
+    ~0.8 s, lowering ~0.35 s, loading ~0.4 s) against 4.5-5.6 s compiling.
+    """
+    preds = []
+
+    def check(x, pred, message):
+        assert message == _INPUT_CHECKS[len(preds)], message  # the order of `_INPUT_CHECKS`
+        preds.append(pred)
+        return x
+
+    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, check)
+    preds = jnp.stack(preds)
+    failed = jnp.any(preds)
+    # Bad input: the solve runs on harmless data (one step) and its result is not
+    # returned, where `error_if` would have stopped the program.
+    times = jnp.where(failed, jnp.arange(keys.shape[0], dtype=times.dtype), times)
+    keys = jnp.where(failed, jnp.asarray([1.0, 0.0, 0.0, 0.0], keys.dtype), keys)
+    v0, v1 = (jnp.where(failed, 0.0, v) for v in (v0, v1))
+    curve = _fit_checked(times, keys, mask, v0, v1, solver, max_steps, throw=False)
+    return curve, failed, jnp.argmax(preds).astype(jnp.int32)
+
+
+def _checked_inputs(times, keys, v0, v1, check):
+    """The run-time checks of the fit's inputs, by `check(x, pred, message)`."""
+    times, keys = check_times_keys(times, keys, check=check)
+    keys = check(keys, ~jnp.all(jnp.isfinite(keys)), _INPUT_CHECKS[1])
+    keys = check(keys, jnp.any(_norm2(keys) == 0), _INPUT_CHECKS[2])
+    v0 = check(v0, ~jnp.all(jnp.isfinite(v0)), _INPUT_CHECKS[3])
+    v1 = check(v1, ~jnp.all(jnp.isfinite(v1)), _INPUT_CHECKS[4])
+    return times, keys, v0, v1
 
 
 @eqx.filter_jit
 def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
-    times, keys = check_times_keys(times, keys)
-    keys = eqx.error_if(keys, ~jnp.all(jnp.isfinite(keys)), "`keys` must be finite (no NaN).")
-    keys = eqx.error_if(keys, jnp.any(_norm2(keys) == 0), "`keys` must be non-zero quaternions.")
+    """The fit inside a caller's transformations: checks by `equinox.error_if`."""
+    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, eqx.error_if)
+    return _fit_checked(times, keys, mask, v0, v1, solver, max_steps, throw)
+
+
+def _fit_checked(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
     keys = unflip(keys)
     dtype = keys.dtype
     n = keys.shape[0]
-    v0 = eqx.error_if(v0, ~jnp.all(jnp.isfinite(v0)), "`start_velocity` must be finite.")
-    v1 = eqx.error_if(v1, ~jnp.all(jnp.isfinite(v1)), "`end_velocity` must be finite.")
     # world -> body frame at the end keys: omega_body = R^T omega_world; used only
     # where `mask` pins omega (a clamped end).
     fixed = jnp.zeros((n, BLOCK), dtype)
@@ -1484,7 +1547,5 @@ def _solve_jaxopt(problem: _Problem, y0: Array, solver, max_steps: int, throw: b
         ok, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached
     )
     if throw:
-        x = eqx.error_if(
-            x, ~ok, "The jaxopt solver did not converge: the energy gradient is not zero."
-        )
+        x = eqx.error_if(x, ~ok, _JAXOPT_FAILED)
     return x, result, {"num_steps": state.iter_num}
