@@ -1205,15 +1205,21 @@ def _top_level_fit(backend: str):
     program = eqx.filter_jit(_deferred_fit, **({"compiler_options": options} if options else {}))
 
     def fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
-        curve, failed, index = program(times, keys, mask, v0, v1, solver, max_steps, throw)
-        # The checks the program made, raised here (eagerly, each ~0.2 ms, ~40 ms on a
-        # first call): by `equinox`, so that `EQX_ON_ERROR` applies as inside a
-        # program and a vmapped batch raises if any member failed.
-        curve = eqx.branched_error_if(curve, failed, index, _INPUT_CHECKS)
-        if throw and _is_jaxopt(solver):
-            curve = eqx.error_if(curve, curve.result != optx.RESULTS.successful, _JAXOPT_FAILED)
-        elif throw:  # optimistix's message for its result, as `throw=True` gives it
-            curve = curve.result.error_if(curve, curve.result != optx.RESULTS.successful)
+        curve, failed, index, unsolved = program(
+            times, keys, mask, v0, v1, solver, max_steps, throw
+        )
+        # The checks the program made, raised here by `equinox` (so that `EQX_ON_ERROR`
+        # applies as inside a program and a vmapped batch raises if any member failed).
+        # Where nothing failed, a plain eager call only reads two flags: the eager
+        # `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
+        # without, and 1.8-1.9 ms with the checks inside the program).
+        if _maybe(failed):
+            curve = eqx.branched_error_if(curve, failed, index, _INPUT_CHECKS)
+        if throw and _maybe(unsolved):
+            if _is_jaxopt(solver):
+                curve = eqx.error_if(curve, unsolved, _JAXOPT_FAILED)
+            else:  # optimistix's message for its result, as its `throw=True` gives it
+                curve = curve.result.error_if(curve, unsolved)
         return curve
 
     fit.program, fit.compiler_options = program, options
@@ -1232,8 +1238,8 @@ _JAXOPT_FAILED = "The jaxopt solver did not converge: the energy gradient is not
 
 def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
     """`_fit` with the input checks returned instead of raised, and the solve's result
-    left to the caller: `(curve, failed, index)`, `_INPUT_CHECKS[index]` the first
-    failed check where `failed`.
+    left to the caller: `(curve, failed, index, unsolved)`, `_INPUT_CHECKS[index]` the
+    first failed check where `failed`, `unsolved` where the solve did not converge.
 
     `equinox.error_if` raises through a host callback, whose address is part of the
     compiled program: JAX's persistent compilation cache (`jax_compilation_cache_dir`)
@@ -1257,7 +1263,13 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     keys = jnp.where(failed, jnp.asarray([1.0, 0.0, 0.0, 0.0], keys.dtype), keys)
     v0, v1 = (jnp.where(failed, 0.0, v) for v in (v0, v1))
     curve = _fit_checked(times, keys, mask, v0, v1, solver, max_steps, throw=False)
-    return curve, failed, jnp.argmax(preds).astype(jnp.int32)
+    unsolved = curve.result != optx.RESULTS.successful
+    return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
+
+
+def _maybe(flag: Array) -> bool:
+    """Whether `flag` may be set: true, or batched (an eager `vmap`'s tracer)."""
+    return isinstance(flag, jax.core.Tracer) or bool(flag)
 
 
 def _checked_inputs(times, keys, v0, v1, check):
