@@ -178,9 +178,17 @@ def _sample_all(curves, t):
 
     from . import splines as qs
 
-    # one compiled program: eagerly, each op of the curves' evaluation is dispatched on
-    # its own (7.0 s for 501 samples of the 8-key example, against 1.5 s compiled)
-    @eqx.filter_jit(compiler_options=qs.compiler_options())
+    # One compiled program, run once: on CPU at LLVM -O0, which compiles faster and runs
+    # slower, by milliseconds here. The bundled example's run (`time taken`, no cache,
+    # two runs each, -O1 against -O0): catmull-rom 7.7-8.9 s against 6.4-6.8 s, squad
+    # 4.9-5.1 against 3.6-3.7, minimal 6.4-7.2 against 6.1-6.8, slerp 2.2 against
+    # 1.9-2.0; every joint of the bundled clips (one run each): 19.4 against 15.7 s (19
+    # joints x 455 samples), 13.7 against 11.6 s (55 x 227).
+    options = qs.compiler_options()
+    if "xla_backend_optimization_level" in options:
+        options["xla_backend_optimization_level"] = 0
+
+    @eqx.filter_jit(compiler_options=options)
     def sample(curves, t):
         q = jax.vmap(lambda c: c(t))(curves)
         w = jax.vmap(lambda c: c.angular_velocity(t))(curves)
