@@ -15,6 +15,9 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
@@ -214,6 +217,52 @@ def bench_batch(batch: int, n: int):
     return out
 
 
+# A new process's first eager fit (10 keys, 60-degree steps): import first, then the fit
+# timed from its call to its result (trace, lowering, compilation or loading, solve).
+_FIRST_FIT = """
+import time, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from scipy.spatial.transform import Rotation
+import quatjax.splines as qs
+rng = np.random.default_rng(0)
+axes = rng.normal(size=(9, 3))
+steps = Rotation.from_rotvec(np.radians(60) * axes / np.linalg.norm(axes, axis=1)[:, None])
+rots = [Rotation.identity()]
+for step in steps:
+    rots.append(rots[-1] * step)
+keys = Rotation.concatenate(rots).as_quat(scalar_first=True)
+times = np.cumsum(rng.uniform(0.5, 1.5, 10))
+t0 = time.perf_counter()
+jax.block_until_ready(qs.fit_minimal_acceleration(times, keys).coefficients)
+print(time.perf_counter() - t0)
+"""
+
+
+def first_fit_in_new_process(cache: str | None) -> float:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env["JAX_PLATFORMS"] = jax.default_backend()
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+    out = subprocess.run(
+        [sys.executable, "-c", _FIRST_FIT], env=env, capture_output=True, text=True, check=True
+    )
+    return float(out.stdout.split()[-1])
+
+
+def bench_process(rounds: int = 3):
+    """First eager fit in a new process: compiling, and from JAX's persistent cache."""
+    runs = {"compiling_s": [], "cache_filled_s": [], "from_cache_s": []}
+    for _ in range(rounds):  # alternating, each round with an empty cache
+        with tempfile.TemporaryDirectory() as cache:
+            runs["cache_filled_s"].append(first_fit_in_new_process(cache))
+            runs["from_cache_s"].append(first_fit_in_new_process(cache))
+        runs["compiling_s"].append(first_fit_in_new_process(None))
+    out = {name: statistics.median(v) for name, v in runs.items()}
+    out.update({f"{name}_all": v for name, v in runs.items()})
+    return out
+
+
 def bench_energy():
     rows = []
     for step in (10, 30, 60, 90, 150, 175):
@@ -357,6 +406,15 @@ def markdown(results) -> str:
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
         f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x).\n"
     )
+    p = results.get("process")
+    if p:
+        out.append(
+            "New process, first eager fit of 10 keys (import excluded; median of "
+            f"{len(p['compiling_s_all'])} alternating rounds): {p['compiling_s']:.1f} s "
+            f"compiling, {p['from_cache_s']:.1f} s from JAX's persistent compilation cache "
+            f"filled by an earlier process (the process filling it: {p['cache_filled_s']:.1f} s)."
+            "\n"
+        )
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
     names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]
     out.append("| step | " + " | ".join(names) + " |\n| ---: |" + " ---: |" * len(names))
@@ -381,7 +439,7 @@ def markdown(results) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="skip 10^4 keys, batch of 100")
-    parts = ["sampling", "fit", "batch", "energy", "mocap"]
+    parts = ["sampling", "fit", "batch", "process", "energy", "mocap"]
     parser.add_argument(
         "--only",
         choices=parts,
@@ -394,6 +452,7 @@ def main() -> None:
         "sampling": lambda: bench_sampling(repeat=15),
         "fit": lambda: bench_fit(sizes, repeat=9),
         "batch": lambda: bench_batch(100 if args.quick else 1000, 20),
+        "process": bench_process,
         "energy": bench_energy,
         "mocap": bench_mocap,
     }
