@@ -1216,10 +1216,7 @@ def _top_level_fit(backend: str):
         if _maybe(failed):
             curve = eqx.branched_error_if(curve, failed, index, _INPUT_CHECKS)
         if throw and _maybe(unsolved):
-            if _is_jaxopt(solver):
-                curve = eqx.error_if(curve, unsolved, _JAXOPT_FAILED)
-            else:  # optimistix's message for its result, as its `throw=True` gives it
-                curve = curve.result.error_if(curve, unsolved)
+            curve = _raise_unsolved(curve, unsolved, solver)
         return curve
 
     fit.program, fit.compiler_options = program, options
@@ -1244,8 +1241,9 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     `equinox.error_if` raises through a host callback, whose address is part of the
     compiled program: JAX's persistent compilation cache (`jax_compilation_cache_dir`)
     then never finds the program again in a new process. Without callbacks, a first
-    eager fit of 10 keys in a new process took 1.6-2.1 s from a warm cache (trace
-    ~0.8 s, lowering ~0.35 s, loading ~0.4 s) against 4.5-5.6 s compiling.
+    eager fit of 10 keys in a new process took 1.6-2.4 s from a warm cache (trace
+    0.8-1 s, lowering 0.35-0.5 s, loading 0.4-0.6 s) against 4.5-6.6 s compiling, at
+    several moments of a 2-core machine (`benchmarks/splines.py --only process`).
     """
     preds = []
 
@@ -1262,7 +1260,7 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     times = jnp.where(failed, jnp.arange(keys.shape[0], dtype=times.dtype), times)
     keys = jnp.where(failed, jnp.asarray([1.0, 0.0, 0.0, 0.0], keys.dtype), keys)
     v0, v1 = (jnp.where(failed, 0.0, v) for v in (v0, v1))
-    curve = _fit_checked(times, keys, mask, v0, v1, solver, max_steps, throw=False)
+    curve = _solved(times, keys, mask, v0, v1, solver, max_steps)
     unsolved = curve.result != optx.RESULTS.successful
     return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
 
@@ -1286,10 +1284,25 @@ def _checked_inputs(times, keys, v0, v1, check):
 def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
     """The fit inside a caller's transformations: checks by `equinox.error_if`."""
     times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, eqx.error_if)
-    return _fit_checked(times, keys, mask, v0, v1, solver, max_steps, throw)
+    curve = _solved(times, keys, mask, v0, v1, solver, max_steps)
+    if throw:
+        curve = _raise_unsolved(curve, curve.result != optx.RESULTS.successful, solver)
+    return curve
 
 
-def _fit_checked(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
+def _raise_unsolved(curve: MinimalAcceleration, unsolved: Array, solver) -> MinimalAcceleration:
+    """`throw=True`: optimistix's message for the solve's result, as its own `throw`
+    gives it, or the jaxopt check's."""
+    if _is_jaxopt(solver):
+        return eqx.error_if(curve, unsolved, _JAXOPT_FAILED)
+    return curve.result.error_if(curve, unsolved)
+
+
+# Its own jit, so that the eager fit's program (`_deferred_fit`) and fits inside a
+# caller's jit (`_fit`) share its trace (~1 s at 10 keys) where a process has both.
+@eqx.filter_jit
+def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceleration:
+    """The fit of checked inputs; its result reported, never raised."""
     keys = unflip(keys)
     dtype = keys.dtype
     n = keys.shape[0]
@@ -1306,7 +1319,7 @@ def _fit_checked(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool)
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
     frozen = jax.lax.stop_gradient(problem)
-    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps, throw)
+    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps, False)
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
     return MinimalAcceleration(
