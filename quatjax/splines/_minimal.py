@@ -711,10 +711,13 @@ class _Problem(eqx.Module):
     keys: Array
     mask: Array  # (n, BLOCK) bool: which unknowns are fixed
     fixed: Array  # (n, BLOCK) their values
+    # `Log(q_i^-1 q_i+1)` `(n-1, 3)`, once: as a property, recomputed by every evaluation
+    # of the energy and its derivatives (four traces of it in a fit, each in the program)
+    deltas: Array
 
-    @property
-    def deltas(self) -> Array:
-        return _key_deltas(self.keys)
+    def __init__(self, times: Array, keys: Array, mask: Array, fixed: Array):
+        self.times, self.keys, self.mask, self.fixed = times, keys, mask, fixed
+        self.deltas = _key_deltas(keys)
 
     @property
     def scale(self) -> Array:
