@@ -71,7 +71,6 @@ from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendr
 from ._newton import BlockNewton
 from ._so3 import (
     body_rates,
-    coefficient_derivatives,
     coefficient_table,
     coefficients,
     inverse_coefficient,
@@ -243,7 +242,8 @@ def _node_alpha_jacobian(y: Array) -> Array:
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)[..., None]
-    a, b, da, db = (c[..., None, None] for c in coefficients(s[..., 0]))
+    table = coefficient_table(s[..., 0], 6)  # a, b, a', b', a'', b'' (one trace)
+    a, b, da, db = (c[..., None, None] for c in table[:4])
     k = _skew(r)
     kk = k @ k
     x = jnp.cross(r, v)
@@ -254,7 +254,7 @@ def _node_alpha_jacobian(y: Array) -> Array:
 
     # d alpha / d r from the invariant form of `_node_alpha_hessian` with lam = e_k:
     # row k is 2 F_s r + F_L e_k + F_P r' + F_Q r'' - a (r'' x e_k) - 2 a' p (r' x e_k).
-    a2, b2 = (c[..., None] for c in coefficient_derivatives(s[..., 0])[:2])
+    a2, b2 = (c[..., None] for c in table[4:])
     b0, a1, b1 = b[..., 0], da[..., 0], db[..., 0]
     p1, qq = p[..., 0], jnp.sum(r * acc, axis=-1, keepdims=True)
     vv = jnp.sum(v * v, axis=-1, keepdims=True)
@@ -424,8 +424,7 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)
-    a, b, a1, b1 = coefficients(s)
-    a2, b2, a3, b3 = coefficient_derivatives(s)
+    a, b, a1, b1, a2, b2, a3, b3 = coefficient_table(s, 8)
 
     def dot(p, q):
         return jnp.sum(p * q, axis=-1)
