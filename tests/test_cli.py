@@ -100,8 +100,12 @@ def test_bvh_one_joint_and_every_joint(tmp_path):
     np.testing.assert_allclose(
         np.abs(np.sum(s[0, 1:5] * clip.quaternions[0, 1], -1)), 1.0, atol=1e-9
     )
-    p = run(["fit", bvh, "--method", "slerp", "--out", "all.csv", "--no-plot"], tmp_path)
+    # a cache folder that cannot be created (under a file) only turns the cache off
+    (tmp_path / "afile").write_text("")
+    args = ["fit", bvh, "--method", "slerp", "--out", "all.csv", "--no-plot"]
+    p = run([*args, "--cache-dir", str(tmp_path / "afile" / "cache")], tmp_path, own_cache=True)
     assert p.returncode == 0, p.stderr
+    assert "no compilation cache" in p.stderr
     assert f"{len(clip.joints)} curve(s)" in p.stdout
     assert f"{len(clip.joints)}/{len(clip.joints)}" in p.stderr  # the progress bar finished
     header, s = read_samples(tmp_path / "all.csv")
