@@ -220,19 +220,11 @@ def bench_batch(batch: int, n: int):
 # A new process's first eager fit (10 keys, 60-degree steps): import first, then the fit
 # timed from its call to its result (trace, lowering, compilation or loading, solve).
 _FIRST_FIT = """
-import time, jax
-jax.config.update("jax_enable_x64", True)
-import numpy as np
-from scipy.spatial.transform import Rotation
-import quatjax.splines as qs
-rng = np.random.default_rng(0)
-axes = rng.normal(size=(9, 3))
-steps = Rotation.from_rotvec(np.radians(60) * axes / np.linalg.norm(axes, axis=1)[:, None])
-rots = [Rotation.identity()]
-for step in steps:
-    rots.append(rots[-1] * step)
-keys = Rotation.concatenate(rots).as_quat(scalar_first=True)
-times = np.cumsum(rng.uniform(0.5, 1.5, 10))
+import sys, time
+sys.path.insert(0, {here!r})
+import jax
+from splines import qs, walk  # this module: x64, and the keys of the fit table
+times, keys = walk(10, 60, seed=10)
 t0 = time.perf_counter()
 jax.block_until_ready(qs.fit_minimal_acceleration(times, keys).coefficients)
 print(time.perf_counter() - t0)
@@ -245,7 +237,11 @@ def first_fit_in_new_process(cache: str | None) -> float:
     if cache:
         env["JAX_COMPILATION_CACHE_DIR"] = cache
     out = subprocess.run(
-        [sys.executable, "-c", _FIRST_FIT], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", _FIRST_FIT.format(here=HERE)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     return float(out.stdout.split()[-1])
 

@@ -1243,8 +1243,8 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     `equinox.error_if` raises through a host callback, whose address is part of the
     compiled program: JAX's persistent compilation cache (`jax_compilation_cache_dir`)
     then never finds the program again in a new process. Without callbacks, a first
-    eager fit of 10 keys in a new process took 1.6-2.4 s from a warm cache (trace
-    0.8-1 s, lowering 0.35-0.5 s, loading 0.4-0.6 s) against 4.5-6.6 s compiling, at
+    eager fit of 10 keys in a new process took 1.6-2.9 s from a warm cache (trace
+    0.8-1 s, lowering 0.35-0.5 s, loading 0.4-0.6 s) against 4.5-6.8 s compiling, at
     several moments of a 2-core machine (`benchmarks/splines.py --only process`).
     """
     preds = []
@@ -1321,7 +1321,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
     frozen = jax.lax.stop_gradient(problem)
-    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps, False)
+    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps)
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
     return MinimalAcceleration(
@@ -1392,7 +1392,7 @@ def _flat_start(problem: _Problem) -> Array:
     return y0.at[:, 0:3].set(m).at[:, 3:6].set(alpha)
 
 
-def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
+def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int):
     """`_solve`; under `jax.vmap` on CPU, the members' solves in chunks of about `CHUNK`
     segments in all (`_map_in_chunks`, strided).
 
@@ -1408,7 +1408,7 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int, throw: 
     static = {}  # the solver's non-array stats (`max_steps`), which custom_vmap cannot return
 
     def one(problem, x0):
-        x, result, stats = _solve(problem, x0, solver, max_steps, throw)
+        x, result, stats = _solve(problem, x0, solver, max_steps, throw=False)
         static.update({k: v for k, v in stats.items() if not isinstance(v, jax.Array)})
         return x, result, {k: v for k, v in stats.items() if isinstance(v, jax.Array)}
 
