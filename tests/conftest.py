@@ -10,6 +10,23 @@ import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
+# XLA compiles the test run's programs on CPU at LLVM -O0 without its fusion emitters:
+# compiling is most of the run's time (the backend compile was 248 of 378 CPU-seconds
+# of test_splines.py and test_gradients.py), and these flags cut it to 86 s (the two
+# files 238 -> 117 s wall; -O1 without fusion emitters 140 s, fusion emitters off alone
+# 200 s). The results are the same IEEE arithmetic; where a program asks for its own
+# options (an eager fit, `quatjax.splines.compiler_options()`) those still apply, so the
+# eager fit is tested as it ships. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at
+# XLA's defaults, and tests/test_sharding.py runs its subprocess at them. Set here, at
+# import, so that every process of the run (workers, notebook kernels, the CLI's
+# subprocesses) has them before its XLA backend starts.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+if os.environ.get("QUATJAX_TEST_XLA_DEFAULTS") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if TEST_XLA_FLAGS not in _flags:
+        os.environ["XLA_FLAGS"] = f"{_flags} {TEST_XLA_FLAGS}".strip()
+    os.environ["QUATJAX_TEST_XLA_FLAGS"] = TEST_XLA_FLAGS
+
 
 def pytest_configure(config):
     """One persistent compilation cache for the whole run, empty at its start.

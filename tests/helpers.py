@@ -1,6 +1,7 @@
 """Shared samplers and comparison helpers for the tests."""
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -10,9 +11,13 @@ from quatjax import splines as qs
 
 BATCH_SHAPES = [(), (1,), (3, 1, 2, 1)]
 
-# `jax.jit` with the fit's compiler options, for the tests' heavy compiled oracles: the
-# same results, compiled in ~0.6x the time.
-jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
+# `jax.jit` for the tests' heavy compiled oracles: with the fit's compiler options (the
+# same results, compiled in ~0.6x the time), except under the test run's own faster
+# flags (`conftest.py`), which those options would override.
+if os.environ.get("QUATJAX_TEST_XLA_FLAGS"):
+    jit_with_options = jax.jit
+else:
+    jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
 
 
 def random_quats(rng: np.random.Generator, shape=(), dtype=np.float64) -> np.ndarray:

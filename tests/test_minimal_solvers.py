@@ -15,6 +15,7 @@ import pytest
 import quatjax as qj
 from quatjax import splines as qs
 
+from .helpers import jit_with_options
 from .test_splines import walk
 
 
@@ -108,8 +109,9 @@ def test_gradients_by_implicit_differentiation_match_differences():
         return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
 
     # jitted as the docstring advises, with the options that compile the fit faster
-    sample = jax.jit(fitted, compiler_options=qs.compiler_options())
-    grad = jax.jit(jax.grad(fitted, argnums=(0, 1, 2)), compiler_options=qs.compiler_options())
+    # (`jit_with_options`: or the test run's own faster flags)
+    sample = jit_with_options(fitted)
+    grad = jit_with_options(jax.grad(fitted, argnums=(0, 1, 2)))
     v0 = jnp.asarray([0.1, 0.2, -0.3])
     args = (jnp.asarray(keys), jnp.asarray(times), v0)
     grads = grad(*args)

@@ -2,7 +2,9 @@
 
 XLA's device count is fixed when JAX starts, so the check runs in a fresh
 interpreter with `--xla_force_host_platform_device_count=4`. It compares sharded
-results with the single-device ones and checks that outputs keep the sharding.
+results with the single-device ones and checks that outputs keep the sharding. It runs
+at XLA's default code generation (the rest of the test run compiles faster, at LLVM -O0:
+`conftest.py`), so it also checks ops against SciPy and fits through their keys there.
 """
 
 import os
@@ -19,6 +21,7 @@ SCRIPT = textwrap.dedent(
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
     import quatjax as qj
     from quatjax import splines as qs
+    from scipy.spatial.transform import Rotation
 
     devices = jax.devices()
     assert len(devices) == 4, devices
@@ -48,6 +51,14 @@ SCRIPT = textwrap.dedent(
     ]:
         fj = jax.jit(f)
         check(name, fj(*args_s), fj(*args))
+    # at XLA's default code generation (the test run's faster flags are not passed
+    # here): the ops against SciPy as well
+    rp, rq = (Rotation.from_quat(np.array(qj.to_xyzw(x))) for x in (p, q))
+    err = np.abs(np.asarray(qj.to_matrix(qj.multiply(ps, qs_))) - (rp * rq).as_matrix()).max()
+    assert err < 1e-12, ("multiply against scipy", err)
+    err = np.abs(np.asarray(qj.rotate(ps, vs)) - rp.apply(np.array(v))).max()
+    assert err < 1e-12, ("rotate against scipy", err)
+    print("ok scipy", err)
 
     # a vmapped batch of minimal-acceleration fits, batch axis over the mesh
     steps = qj.from_rotvec(0.9 * jax.random.normal(key, (8, 5, 3), jnp.float64))
@@ -55,6 +66,9 @@ SCRIPT = textwrap.dedent(
     times = jnp.broadcast_to(jnp.arange(5.0), (8, 5))
     ts_ = jnp.linspace(0.0, 4.0, 33)
     single = jnp.stack([qs.fit_minimal_acceleration(times[i], keys[i])(ts_) for i in range(8)])
+    at_keys = np.asarray(single[:, ::8])  # ts_ holds the key times at every 8th sample
+    err = np.minimum(np.abs(at_keys - keys), np.abs(at_keys + keys)).max()
+    assert err < 1e-12, ("fits through their keys", err)
     # one vmapped solve (32 segments), and the solves in strided chunks of two members
     # (`_minimal._solve_members`, as for batches above ~1024 segments; the caches
     # cleared, or the first program's batching would serve again)
@@ -88,11 +102,16 @@ SCRIPT = textwrap.dedent(
 
 def test_sharded_ops_and_fits_equal_single_device():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    # at XLA's default code generation, not the test run's faster flags (`conftest.py`)
+    flags = env.get("XLA_FLAGS", "")
+    if env.get("QUATJAX_TEST_XLA_FLAGS"):
+        flags = flags.replace(env["QUATJAX_TEST_XLA_FLAGS"], "")
+    env["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=4"
     env["JAX_PLATFORMS"] = "cpu"
     p = subprocess.run(
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900
     )
     assert p.returncode == 0, p.stdout + p.stderr
-    for name in ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "fit", "fit in chunks"):
+    names = ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "scipy", "fit")
+    for name in names + ("fit in chunks",):
         assert f"ok {name}" in p.stdout, p.stdout
