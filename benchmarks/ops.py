@@ -252,7 +252,7 @@ def dispatch_overhead(repeat: int = 2000):
 
     return {
         "quatjax_jit_multiply_us": per_call(lambda: jax.block_until_ready(mul(p, q))),
-        # an eager call: the op's own compiled program (`_base.compiled_op`)
+        # an eager call: the op's own compiled program (`_base.compiled`)
         "quatjax_eager_multiply_us": per_call(lambda: jax.block_until_ready(qj.multiply(p, q))),
         "scipy_compose_us": per_call(lambda: rp * rq),
         "scipy_from_quat_compose_as_quat_us": per_call(

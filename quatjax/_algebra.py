@@ -30,7 +30,7 @@ from ._base import (
     Scalar,
     broadcast_batch,
     check_last,
-    compiled_op,
+    compiled,
     safe_sqrt,
     same_dtype,
 )
@@ -89,7 +89,7 @@ def _pair(p: ArrayLike, q: ArrayLike, names=("p", "q")) -> tuple[Array, Array]:
     return p, q
 
 
-@compiled_op()
+@compiled()
 def multiply(p: ArrayLike, q: ArrayLike) -> Quaternion:
     """Hamilton product `p q`.
 
@@ -105,7 +105,7 @@ def multiply(p: ArrayLike, q: ArrayLike) -> Quaternion:
     return _mul(p, q)
 
 
-@compiled_op()
+@compiled()
 def conjugate(q: ArrayLike) -> Quaternion:
     """Conjugate `q* = (w, -x, -y, -z)`; the inverse rotation for unit `q`."""
     return _conj(check_last(q, 4, "q"))
@@ -119,7 +119,7 @@ def _norm2(q: Array) -> Array:
     return out
 
 
-@compiled_op()
+@compiled()
 def norm(q: ArrayLike) -> Scalar:
     """Euclidean norm `|q| = sqrt(w^2 + x^2 + y^2 + z^2)`, `(...,)`.
 
@@ -128,21 +128,21 @@ def norm(q: ArrayLike) -> Scalar:
     return safe_sqrt(_norm2(check_last(q, 4, "q")))
 
 
-@compiled_op()
+@compiled()
 def normalize(q: ArrayLike) -> Quaternion:
     """`q / |q|`. A zero quaternion has no direction and gives NaN."""
     q = check_last(q, 4, "q")
     return q * jax.lax.rsqrt(_norm2(q))[..., None]
 
 
-@compiled_op()
+@compiled()
 def inverse(q: ArrayLike) -> Quaternion:
     """Multiplicative inverse `q^-1 = q* / |q|^2`, for any non-zero quaternion."""
     q = check_last(q, 4, "q")
     return _conj(q) / _norm2(q)[..., None]
 
 
-@compiled_op()
+@compiled()
 def dot(p: ArrayLike, q: ArrayLike) -> Scalar:
     """Four-dimensional dot product `p . q`; `cos(theta/2)` of the relative rotation."""
     p, q = _pair(p, q)

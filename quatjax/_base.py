@@ -11,6 +11,7 @@ import inspect
 from collections.abc import Callable
 from typing import TypeVar
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,32 +25,46 @@ Scalar = Float[Array, "*batch"]
 
 _F = TypeVar("_F", bound=Callable)
 
-# Arguments that `jax.jit` takes as they are; anything else (a list, a string, an
-# object) sends the call down the eager path, where `as_float` converts it or names it.
+# Arguments that `jax.jit` takes as they are; lists and tuples of numbers become arrays
+# first (`as_float`, which names the argument where they are not numbers); anything
+# else (a string, an object) sends the call down the eager path, where the function's
+# own checks name it.
 _ARRAY_LIKE = (jax.Array, np.ndarray, np.generic, bool, int, float, complex)
 _STATIC = (str, bool, int, np.bool_, np.integer)
 
 
-def compiled_op(*static: str) -> Callable[[_F], _F]:
-    """Run a public op as one compiled program (`jax.jit`) when it is called eagerly.
+def compiled(*static: str, checks: bool = False) -> Callable[[_F], _F]:
+    """Run a public op or curve constructor as one compiled program when it is called
+    eagerly (`jax.jit`; `equinox.filter_jit` with `checks=True`).
 
-    Eagerly, JAX dispatches an op's few dozen primitives one by one, each compiled
-    on its first use. On 100 quaternions (float64, 2-core CPU, fresh processes): a
-    first `multiply` 0.45 s and later calls 3.9 ms op by op, 0.08-0.11 s and 27 us
-    compiled; `slerp` 1.6-1.7 s / 5.1 ms against 0.25-0.34 s / 0.24-0.29 ms;
+    Eagerly, JAX dispatches a function's few dozen primitives one by one, each
+    compiled on its first use. On 100 quaternions (float64, 2-core CPU, fresh
+    processes): a first `multiply` 0.45 s and later calls 3.9 ms op by op, 0.08-0.11 s
+    and 27 us compiled; `slerp` 1.6-1.7 s / 5.1 ms against 0.25-0.34 s / 0.24-0.29 ms;
     `from_matrix` 1.1 s / 200 ms (its `lax.cond` traced both branches anew on every
-    call) against 0.35-0.39 s / 44-60 us. Inside the caller's `jit`, `vmap` or
-    `grad` the op is inlined into the caller's program (`inline=True`), as if
-    undecorated; its trace is cached by shapes there too.
+    call) against 0.35-0.39 s / 44-60 us; the four closed-form curves through 8 keys
+    6.5 s against 2.5 s in a fresh process (B-spline 3.1 -> 0.55 s). Inside the
+    caller's `jit`, `vmap` or `grad` an op is inlined into the caller's program
+    (`inline=True`), as if undecorated; its trace is cached by shapes there too.
 
     `static` names the parameters that select code rather than carry data (`seq`,
     `degrees`, `shortest`, `axis`): strings, bools or integers, static arguments of
-    the `jit`. A call with anything else there, or with other than arrays, numbers
-    or `None` for the data (lists, say), runs op by op, as before.
+    the `jit`. Lists and tuples given as data become arrays first (`as_float`, named
+    by their parameter). A call with anything else there (a list for `seq`, a string
+    for a quaternion) runs undecorated, so that the function's own checks report it.
+
+    `checks=True` for functions with `equinox.error_if` checks at run time (the curve
+    constructors' key times): compiled by `equinox.filter_jit`, which raises a failed
+    check as `equinox.EquinoxRuntimeError` with its message, where under `jax.jit` it
+    surfaces as an XLA callback error. (`filter_jit` takes every non-array argument as
+    static, and costs more per call: fine for constructors, not for the ops.)
     """
 
     def decorate(fn: _F) -> _F:
-        jitted = jax.jit(fn, static_argnames=static, inline=True)
+        if checks:
+            jitted = eqx.filter_jit(fn)
+        else:
+            jitted = jax.jit(fn, static_argnames=static, inline=True)
         # positions of the static parameters: no `inspect.Signature.bind` per call
         # (~2.9 us of an eager call's ~10.6 us on one quaternion, measured)
         names = list(inspect.signature(fn).parameters)
@@ -60,12 +75,25 @@ def compiled_op(*static: str) -> Callable[[_F], _F]:
                 return isinstance(value, _STATIC)
             return value is None or isinstance(value, _ARRAY_LIKE)
 
+        def takes_all(args, kwargs) -> bool:
+            return all(takes(i in static_at, v) for i, v in enumerate(args)) and all(
+                takes(name in static, v) for name, v in kwargs.items()
+            )
+
+        def data(value, name: str, is_static: bool):
+            if not is_static and isinstance(value, (list, tuple)):
+                return as_float(value, name)
+            return value
+
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
-            if all(takes(i in static_at, v) for i, v in enumerate(args)) and all(
-                takes(name in static, v) for name, v in kwargs.items()
-            ):
+            if takes_all(args, kwargs):
                 return jitted(*args, **kwargs)
+            if len(args) <= len(names):  # else the function's own TypeError
+                args = tuple(data(v, names[i], i in static_at) for i, v in enumerate(args))
+                kwargs = {k: data(v, k, k in static) for k, v in kwargs.items()}
+                if takes_all(args, kwargs):
+                    return jitted(*args, **kwargs)
             return fn(*args, **kwargs)
 
         return wrapper  # type: ignore[return-value]

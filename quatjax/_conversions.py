@@ -10,11 +10,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _mul, _norm2, _split
-from ._base import Matrix, Quaternion, Vector, check_last, check_matrix, compiled_op, safe_sqrt
+from ._base import Matrix, Quaternion, Vector, check_last, check_matrix, compiled, safe_sqrt
 from ._elementary import atan2_nonneg, sincos
 
 
-@compiled_op()
+@compiled()
 def to_matrix(q: ArrayLike) -> Matrix:
     """Rotation matrix `R` with `R @ v == rotate(q, v)`, shape `(..., 3, 3)`.
 
@@ -149,7 +149,7 @@ def _from_matrix_jvp(primals, tangents):
     return q, eigvec_tangent(davenport(m), q, davenport(dm))
 
 
-@compiled_op()
+@compiled()
 def from_matrix(m: ArrayLike) -> Quaternion:
     """Unit quaternion of a rotation matrix `(..., 3, 3)`.
 
@@ -192,7 +192,7 @@ def _elementary(axis: int, a: Array) -> Array:
     return jnp.stack(comps, axis=-1)
 
 
-@compiled_op("seq", "degrees")
+@compiled("seq", "degrees")
 def from_euler(angles: ArrayLike, seq: str, degrees: bool = False) -> Quaternion:
     """Quaternion from three Euler angles `(..., 3)` about the axes in `seq`.
 
@@ -211,7 +211,7 @@ def from_euler(angles: ArrayLike, seq: str, degrees: bool = False) -> Quaternion
     return _mul(q1, _mul(q2, q3))
 
 
-@compiled_op("seq", "degrees")
+@compiled("seq", "degrees")
 def to_euler(q: ArrayLike, seq: str, degrees: bool = False) -> Vector:
     """Euler angles `(..., 3)` of `q` for any of the 24 sequences, matching SciPy.
 
@@ -270,14 +270,14 @@ def to_euler(q: ArrayLike, seq: str, degrees: bool = False) -> Vector:
     return angles
 
 
-@compiled_op()
+@compiled()
 def from_xyzw(q: ArrayLike) -> Quaternion:
     """Reorder a scalar-last `[x, y, z, w]` quaternion (SciPy's default) to `[w, x, y, z]`."""
     q = check_last(q, 4, "q")
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
 
 
-@compiled_op()
+@compiled()
 def to_xyzw(q: ArrayLike) -> Array:
     """Reorder `[w, x, y, z]` to scalar-last `[x, y, z, w]` (SciPy's `from_quat` default)."""
     q = check_last(q, 4, "q")

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _conj, _mul, _norm2, _pair, _split
-from ._base import Quaternion, Scalar, Vector, check_last, compiled_op, safe_sqrt, series_threshold
+from ._base import Quaternion, Scalar, Vector, check_last, compiled, safe_sqrt, series_threshold
 from ._elementary import atan2_nonneg, sincos
 
 
@@ -82,7 +82,7 @@ def _safe_log_norm(n2: Array) -> Array:
     return 0.5 * jnp.log(n2)
 
 
-@compiled_op()
+@compiled()
 def exp(q: ArrayLike) -> Quaternion:
     """Quaternion exponential of a full quaternion `q = (d, m u)`, `|u| = 1`:
 
@@ -96,7 +96,7 @@ def exp(q: ArrayLike) -> Quaternion:
     return jnp.exp(q[..., :1]) * _exp_pure(q[..., 1:])
 
 
-@compiled_op()
+@compiled()
 def log(q: ArrayLike) -> Quaternion:
     """Quaternion logarithm, the principal branch:
 
@@ -111,7 +111,7 @@ def log(q: ArrayLike) -> Quaternion:
     return jnp.concatenate([_safe_log_norm(_norm2(q))[..., None], _log_unit_vec(q)], axis=-1)
 
 
-@compiled_op()
+@compiled()
 def power(q: ArrayLike, t: ArrayLike) -> Quaternion:
     """`q^t = exp(t log q)`; `t` broadcasts against the batch shape of `q`.
 
@@ -132,7 +132,7 @@ def _canon_sign(q: Array) -> Array:
     return jnp.where(w != 0, jnp.sign(w), s)
 
 
-@compiled_op()
+@compiled()
 def from_rotvec(r: ArrayLike) -> Quaternion:
     """Unit quaternion of the rotation vector `r = theta n` (radians):
 
@@ -142,7 +142,7 @@ def from_rotvec(r: ArrayLike) -> Quaternion:
     return _exp_pure(0.5 * r)
 
 
-@compiled_op()
+@compiled()
 def to_rotvec(q: ArrayLike) -> Vector:
     """Rotation vector `theta n` with `theta` in `[0, pi]` (as SciPy's `as_rotvec`).
 
@@ -156,7 +156,7 @@ def to_rotvec(q: ArrayLike) -> Vector:
     return 2.0 * _log_unit_vec(q)
 
 
-@compiled_op()
+@compiled()
 def angle(q: ArrayLike) -> Scalar:
     """Rotation angle in `[0, pi]`: `2 atan2(|v|, |w|)`.
 
@@ -168,7 +168,7 @@ def angle(q: ArrayLike) -> Scalar:
     return 2.0 * atan2_nonneg(safe_sqrt(_norm2(q[..., 1:])), jnp.abs(q[..., 0]))
 
 
-@compiled_op()
+@compiled()
 def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
     """Geodesic distance between two rotations, `angle(p^-1 q)` in `[0, pi]`.
 
@@ -180,7 +180,7 @@ def distance(p: ArrayLike, q: ArrayLike) -> Scalar:
     return 2.0 * atan2_nonneg(safe_sqrt(_norm2(r[..., 1:])), jnp.abs(r[..., 0]))
 
 
-@compiled_op()
+@compiled()
 def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     """Rotation by `angle` (radians) about `axis` (normalised here; must be non-zero).
 
@@ -196,7 +196,7 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     return jnp.concatenate([cos[..., None], sin[..., None] * n], axis=-1)
 
 
-@compiled_op()
+@compiled()
 def to_axis_angle(q: ArrayLike) -> tuple[Vector, Scalar]:
     """`(axis, angle)` with a unit `axis` and `angle` in `[0, pi]`.
 

@@ -7,7 +7,7 @@ from jaxtyping import Array, ArrayLike
 
 from . import _soa
 from ._algebra import _norm2, _pair
-from ._base import Quaternion, as_float, broadcast_batch, compiled_op
+from ._base import Quaternion, as_float, broadcast_batch, compiled
 
 
 def _prepare(p, q, t) -> tuple[Array, Array, Array]:
@@ -24,7 +24,7 @@ def _shorter(p: Array, q: Array) -> Array:
     return jnp.where(d < 0, -q, q)
 
 
-@compiled_op()
+@compiled()
 def lerp(p: ArrayLike, q: ArrayLike, t: ArrayLike) -> Quaternion:
     """Entrywise linear interpolation `(1 - t) p + t q` (not unit in general)."""
     p, q, t = _prepare(p, q, t)
@@ -32,7 +32,7 @@ def lerp(p: ArrayLike, q: ArrayLike, t: ArrayLike) -> Quaternion:
     return (1.0 - t) * p + t * q
 
 
-@compiled_op("shortest")
+@compiled("shortest")
 def nlerp(p: ArrayLike, q: ArrayLike, t: ArrayLike, shortest: bool = True) -> Quaternion:
     """Normalised lerp: `normalize((1 - t) p + t q)`, on the shorter arc by default.
 
@@ -48,7 +48,7 @@ def nlerp(p: ArrayLike, q: ArrayLike, t: ArrayLike, shortest: bool = True) -> Qu
     return r / jnp.sqrt(_norm2(r))[..., None]
 
 
-@compiled_op("shortest")
+@compiled("shortest")
 def slerp(p: ArrayLike, q: ArrayLike, t: ArrayLike, shortest: bool = True) -> Quaternion:
     """Spherical linear interpolation (Shoemake 1985), constant angular speed:
 

@@ -14,7 +14,7 @@ from ._base import (
     as_float,
     broadcast_batch,
     check_last,
-    compiled_op,
+    compiled,
     cross,
     same_dtype,
 )
@@ -22,7 +22,7 @@ from ._conversions import davenport, eigvec_tangent, to_matrix
 from ._expmap import _canon_sign
 
 
-@compiled_op()
+@compiled()
 def rotate(q: ArrayLike, v: ArrayLike) -> Vector:
     """Rotate vectors `v` `(..., 3)` by `q`: the vector part of `q (0, v) q^-1`.
 
@@ -51,7 +51,7 @@ def rotate(q: ArrayLike, v: ArrayLike) -> Vector:
     )
 
 
-@compiled_op()
+@compiled()
 def canonicalize(q: ArrayLike) -> Quaternion:
     """The representative of `{q, -q}` with `w > 0`; for `w == 0`, the first
     non-zero of `x, y, z` is made positive (so the choice is deterministic)."""
@@ -71,7 +71,7 @@ def random(key, shape: tuple[int, ...] = (), dtype=jnp.float32) -> Quaternion:
     return g * jax.lax.rsqrt(_norm2(g))[..., None]
 
 
-@compiled_op()
+@compiled()
 def from_two_vectors(u: ArrayLike, v: ArrayLike) -> Quaternion:
     """The minimal rotation (about `u x v`) taking the direction of `u` to that of `v`.
 
@@ -121,7 +121,7 @@ def _top_eigvec_jvp(primals, tangents):
     return v, eigvec_tangent(k, v, dk)
 
 
-@compiled_op("axis")
+@compiled("axis")
 def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quaternion:
     """Chordal L2 mean along `axis`, as SciPy's `Rotation.mean`.
 
@@ -158,7 +158,7 @@ def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quate
     return _top_eigvec(m)
 
 
-@compiled_op()
+@compiled()
 def align_vectors(
     a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None
 ) -> tuple[Quaternion, Scalar]:

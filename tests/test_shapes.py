@@ -1,11 +1,13 @@
 """Batch shapes, broadcasting, dtype preservation, jit and vmap equal eager."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import quatjax as qj
+from quatjax import splines as qs
 
 from .helpers import BATCH_SHAPES, random_quats, random_vectors
 
@@ -111,7 +113,7 @@ def test_matrix_euler_batch(shape):
 
 
 def _public_op_calls(rng, dtype):
-    """One call of every public op that `_base.compiled_op` decorates: name -> (op, args)."""
+    """One call of every public op that `_base.compiled` decorates: name -> (op, args)."""
     p, q = (random_quats(rng, (5,), dtype) for _ in range(2))
     u, v = (random_vectors(rng, (5,), dtype=dtype) for _ in range(2))
     t = rng.uniform(size=5).astype(dtype)
@@ -151,7 +153,7 @@ def _public_op_calls(rng, dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_eager_calls_run_one_compiled_program(dtype):
-    """An eager call of a public op runs it as one compiled program (`compiled_op`):
+    """An eager call of a public op runs it as one compiled program (`compiled`):
     equal to its op-by-op evaluation (the undecorated `__wrapped__`), no trace or
     compilation when called again with equal shapes, and inlined under `jit`."""
     calls = _public_op_calls(np.random.default_rng(3), dtype)
@@ -184,11 +186,22 @@ def test_eager_calls_run_one_compiled_program(dtype):
 
 
 def test_eager_calls_with_lists_and_bad_arguments():
-    # lists, tuples and other non-arrays take the eager path: converted, or named in the error
-    np.testing.assert_allclose(
-        qj.multiply([1.0, 0.0, 0.0, 0.0], (0.0, 1.0, 0.0, 0.0)),
-        qj.multiply(jnp.asarray([1.0, 0, 0, 0]), jnp.asarray([0.0, 1, 0, 0])),
-    )
+    # lists and tuples as data become arrays (named where they are not numbers), then
+    # the compiled program runs; other non-arrays run undecorated, named in the
+    # function's own error
+    p, q = jnp.asarray([1.0, 0, 0, 0]), jnp.asarray([0.0, 1, 0, 0])
+    expected = qj.multiply(p, q)
+    np.testing.assert_array_equal(qj.multiply([1.0, 0.0, 0.0, 0.0], (0.0, 1.0, 0.0, 0.0)), expected)
+    np.testing.assert_array_equal(qj.multiply([1, 0, 0, 0], q), expected)  # ints -> float
+    keys = qj.normalize(jnp.asarray(random_quats(np.random.default_rng(5), (4,))))
+    curve = qs.squad(jnp.arange(4.0), keys)
+    np.testing.assert_array_equal(qs.squad([0.0, 1.0, 2.0, 3.0], keys.tolist())(1.5), curve(1.5))
+    with pytest.raises(ValueError, match="`p` must be an array of numbers, got list"):
+        qj.multiply(["w", "x", "y", "z"], q)
+    with pytest.raises(ValueError, match="`control` must be an array of numbers, got list"):
+        qs.bspline([0.0, 1.0, 2.0, 3.0], [["w", "x", "y", "z"]] * 4)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
+        qs.squad([0.0, 1.0, 1.0, 3.0], keys.tolist())  # a constructor's run-time check
     with pytest.raises(ValueError, match="`q` must be an array of numbers"):
         qj.conjugate("wxyz")
     with pytest.raises(ValueError, match="`seq` must be three axes"):

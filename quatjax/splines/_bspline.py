@@ -8,8 +8,9 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .. import _soa
 from .._algebra import _conj, _mul
+from .._base import compiled
 from ._classic import _rel_log
-from ._curve import AbstractCurve, check_times_keys, compiled, unflip
+from ._curve import AbstractCurve, check_times_keys, unflip
 
 
 def _basis(knots: Array, s: Array, t: Array) -> list[Array]:
@@ -85,7 +86,7 @@ def _cumulative_basis(knot_vector: Array, times: Array) -> Array:
     return values @ jnp.asarray(_FROM_VALUES.T, times.dtype)
 
 
-@compiled
+@compiled(checks=True)
 def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
     """Cumulative cubic B-spline on S^3 (Kim, Kim & Shin, SIGGRAPH 95), C2, approximating.
 

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import abc
-import functools
-import inspect
 
 import equinox as eqx
 import jax
@@ -145,30 +143,6 @@ def _find_segment(times: Array, t: Array) -> Array:
         return jnp.clip(j - 1, 0, last).astype(jnp.int32)
 
     return jax.lax.cond(jnp.all(found), lambda _: i, binary, None)
-
-
-def compiled(constructor):
-    """Run a curve constructor as one compiled program (`equinox.filter_jit`).
-
-    Called eagerly, a constructor dispatches its few dozen operations one by one,
-    each compiled on first use: building the four closed-form curves through 8
-    keys took 6.5 s in a fresh process, compiled 2.5 s (B-spline 3.1 -> 0.55 s;
-    2-core CPU), and later calls with the same shapes are cache hits. Lists and
-    tuples become arrays first (`filter_jit` would treat them as static).
-    Under `jit`, `vmap` or `grad` the inner `filter_jit` is inlined.
-    """
-    jitted = eqx.filter_jit(constructor)
-    signature = inspect.signature(constructor)
-
-    @functools.wraps(constructor)
-    def wrapper(*args, **kwargs):
-        bound = signature.bind(*args, **kwargs)
-        for name, value in bound.arguments.items():
-            if isinstance(value, (list, tuple)):
-                bound.arguments[name] = as_float(value, name)
-        return jitted(*bound.args, **bound.kwargs)
-
-    return wrapper
 
 
 def _check_frame(frame: str) -> None:
