@@ -14,10 +14,12 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # compiling is most of the run's time (the backend compile was 248 of 378 CPU-seconds
 # of test_splines.py and test_gradients.py), and these flags cut it to 86 s (the two
 # files 238 -> 117 s wall; -O1 without fusion emitters 140 s, fusion emitters off alone
-# 200 s). The results are the same IEEE arithmetic; where a program asks for its own
-# options (an eager fit, `quatjax.splines.compiler_options()`) those still apply, so the
-# eager fit is tested as it ships. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at
-# XLA's defaults, and tests/test_sharding.py runs its subprocess at them. Set here, at
+# 200 s; the whole suite 982 -> 597 s wall, 29 -> 18 CPU-minutes, 2-core machine). They
+# compute the same values to rounding (no fast math either way, and the suite's
+# tolerances are far above rounding); where a program asks for its own options (an
+# eager fit, `quatjax.splines.compiler_options()`) those still apply, so the eager fit
+# is tested as it ships. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at XLA's
+# defaults, and tests/test_sharding.py runs its subprocess at them. Set here, at
 # import, so that every process of the run (workers, notebook kernels, the CLI's
 # subprocesses) has them before its XLA backend starts.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
