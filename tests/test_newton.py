@@ -15,7 +15,7 @@ from quatjax.splines import _minimal as m
 from quatjax.splines._banded import block_thomas
 from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import _step_model_change, block_matvec
-from quatjax.splines._so3 import coefficient_derivatives, coefficient_table, coefficients
+from quatjax.splines._so3 import coefficient_table, coefficients
 
 from .helpers import jit_with_options as jit
 from .test_splines import walk
@@ -89,7 +89,7 @@ def test_coefficient_table_against_exact_series():
 
 def test_coefficient_derivatives_are_continuous_and_right():
     s = jnp.asarray([1e-6, 0.5, 1.0 - 1e-9, 1.0 + 1e-9, 3.0, 20.0])
-    a2, b2, a3, b3 = coefficient_derivatives(s)
+    a2, b2, a3, b3 = coefficient_table(s, 8)[4:]  # the second and third derivatives
 
     def d(k, i):  # k-th derivative of coefficient i by nested jax.grad
         f = lambda x: coefficients(x)[i]  # noqa: E731

@@ -125,11 +125,6 @@ def coefficients(s: Array) -> tuple[Array, Array, Array, Array]:
     return coefficient_table(s, 4)
 
 
-def coefficient_derivatives(s: Array) -> tuple[Array, Array, Array, Array]:
-    """Second and third derivatives of `a(s)` and `b(s)`: `(a2, b2, a3, b3)`."""
-    return coefficient_table(s, 8)[4:]
-
-
 def inverse_coefficient(s: Array) -> Array:
     """`c(s) = 1/s - cot(theta/2) / (2 theta)` of `J_r^-1` (finite for `theta < 2 pi`)."""
     small, ss, th = _split(s)
