@@ -16,10 +16,11 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # files 238 -> 117 s wall; -O1 without fusion emitters 140 s, fusion emitters off alone
 # 200 s; the whole suite 982 -> 597 s wall, 29 -> 18 CPU-minutes, 2-core machine). They
 # compute the same values to rounding (no fast math either way, and the suite's
-# tolerances are far above rounding); where a program asks for its own options (an
-# eager fit, `quatjax.splines.compiler_options()`) those still apply, so the eager fit
-# is tested as it ships. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at XLA's
-# defaults, and tests/test_sharding.py runs its subprocess at them. Set here, at
+# tolerances are far above rounding). They set the two options of the fit's own
+# `quatjax.splines.compiler_options()`, which then leaves them to `XLA_FLAGS`: eager
+# fits compile at -O0 too. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at XLA's
+# defaults (and eager fits with their shipped options), and tests/test_sharding.py
+# runs its subprocess there. Set here, at
 # import, so that every process of the run (workers, notebook kernels, the CLI's
 # subprocesses) has them before its XLA backend starts.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
@@ -57,3 +58,37 @@ def pytest_unconfigure(config):
     path = getattr(config, "_quatjax_cache", None)
     if path:
         shutil.rmtree(path, ignore_errors=True)
+
+
+# The order in which the two workers take the files (`--dist loadfile
+# --no-loadscope-reorder`): the longest first, so that no long file starts last while
+# the other worker idles (xdist's own order, by number of tests, ran the fit files and
+# the tutorials last: one worker busy 686 s, the other 574 s). Worker-seconds of one
+# run (2-core machine): the fit files and test_splines 140-160 each, test_sharding 72,
+# the tutorials 9-66, the other tests 0-59; a file not named here runs after these.
+LONGEST_FIRST = (
+    "tests/test_newton.py",
+    "tests/test_splines.py",
+    "tests/test_minimal.py",
+    "tests/test_minimal_solvers.py",
+    "tests/test_sharding.py",
+    "notebooks/07_differentiable_pipelines.ipynb",
+    "tests/test_gradients.py",
+    "notebooks/05_curves_through_keyframes.ipynb",
+    "tests/test_cli.py",
+    "tests/test_shapes.py",
+    "tests/test_oracles.py",
+    "notebooks/06_motion_capture.ipynb",
+    "notebooks/08_quaternion_julia_sets.ipynb",
+    "tests/test_elementary.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+
+    def file_rank(item):
+        path = item.path.relative_to(config.rootpath).as_posix()
+        return rank.get(path, len(rank))
+
+    items.sort(key=file_rank)  # stable: a file's tests keep their order

@@ -1,7 +1,6 @@
 """Shared samplers and comparison helpers for the tests."""
 
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -11,13 +10,10 @@ from quatjax import splines as qs
 
 BATCH_SHAPES = [(), (1,), (3, 1, 2, 1)]
 
-# `jax.jit` for the tests' heavy compiled oracles: with the fit's compiler options (the
-# same results, compiled in ~0.6x the time), except under the test run's own faster
-# flags (`conftest.py`), which those options would override.
-if os.environ.get("QUATJAX_TEST_XLA_FLAGS"):
-    jit_with_options = jax.jit
-else:
-    jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
+# `jax.jit` for the tests' heavy compiled oracles, with the fit's compiler options (the
+# same results, compiled in ~0.6x the time); none under the test run's own flags
+# (`conftest.py`), which set the same two options.
+jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
 
 
 def random_quats(rng: np.random.Generator, shape=(), dtype=np.float64) -> np.ndarray:

@@ -14,11 +14,15 @@ from quatjax import io
 from quatjax._cli import main
 
 
-def run(args, cwd, own_cache=False):
-    """`python -m quatjax ARGS` in `cwd`; `own_cache`: without the suite's JAX cache."""
+def run(args, cwd, own_cache=False, as_shipped=False):
+    """`python -m quatjax ARGS` in `cwd`; `own_cache`: without the suite's JAX cache;
+    `as_shipped`: without the test run's XLA flags (`conftest.py`), so that the fit
+    compiles with its own options, as for a user."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     if own_cache:
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    if as_shipped and env.get("QUATJAX_TEST_XLA_FLAGS"):
+        env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(env["QUATJAX_TEST_XLA_FLAGS"], "")
     return subprocess.run(
         [sys.executable, "-m", "quatjax", *args],
         cwd=cwd,
@@ -49,7 +53,8 @@ def read_samples(path):
 
 
 def test_default_run_fits_the_bundled_example(tmp_path):
-    p = run(["fit", "--cache-dir", str(tmp_path / "cache")], tmp_path, own_cache=True)
+    args = ["fit", "--cache-dir", str(tmp_path / "cache")]
+    p = run(args, tmp_path, own_cache=True, as_shipped=True)
     assert p.returncode == 0, p.stderr
     # the fit's program (~3 s to compile; JAX keeps those of 1 s or more) for the next run
     kept = os.listdir(tmp_path / "cache")

@@ -4,6 +4,8 @@ Apart from `test_minimal.py` so that the two halves run on different test worker
 here have 6 keys where the test allows, so that they share one compiled program.
 """
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -109,7 +111,7 @@ def test_gradients_by_implicit_differentiation_match_differences():
         return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
 
     # jitted as the docstring advises, with the options that compile the fit faster
-    # (`jit_with_options`: or the test run's own faster flags)
+    # (`jit_with_options`; under the test run's flags there are none)
     sample = jit_with_options(fitted)
     grad = jit_with_options(jax.grad(fitted, argnums=(0, 1, 2)))
     v0 = jnp.asarray([0.1, 0.2, -0.3])
@@ -133,8 +135,24 @@ def test_gradients_by_implicit_differentiation_match_differences():
 def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     from quatjax.splines import _minimal
 
+    shipped = _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
+    assert set(shipped) == {"xla_cpu_use_fusion_emitters", "xla_backend_optimization_level"}
+    # what `XLA_FLAGS` sets is the user's (here the test run's flags: `conftest.py`)
+    for flags, left in [
+        ("", shipped),
+        ("--xla_backend_optimization_level=3", {"xla_cpu_use_fusion_emitters": False}),
+        ("--xla_dump_to=x --xla_cpu_use_fusion_emitters", {"xla_backend_optimization_level": 1}),
+        ("--xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=0", {}),
+        ("--xla_backend_optimization_level_x=0", shipped),  # another option's name
+    ]:
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        _minimal._accepted_options.cache_clear()
+        assert qs.compiler_options() == left, flags
+    monkeypatch.undo()
+    _minimal._accepted_options.cache_clear()
     options = qs.compiler_options()
-    assert options == _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
+    run_flags = os.environ.get("XLA_FLAGS", "")
+    assert options == {k: v for k, v in shipped.items() if f"--{k}" not in run_flags}
     assert qs.compiler_options("gpu") == {}  # none known to help there
     assert _minimal._top_level_fit("cpu").compiler_options == options  # what eager calls take
     times, keys = walk(6, 80, seed=3)

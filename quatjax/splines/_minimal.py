@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import Any
 
 import equinox as eqx
@@ -1174,9 +1175,23 @@ _COMPILER_OPTIONS = {
 }
 
 
+def _set_in_xla_flags(name: str) -> bool:
+    """Whether the user's `XLA_FLAGS` set the option `name` (`--name=value`, `--name`)."""
+    return any(
+        flag == f"--{name}" or flag.startswith(f"--{name}=")
+        for flag in os.environ.get("XLA_FLAGS", "").split()
+    )
+
+
 @functools.cache
 def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
-    options = _COMPILER_OPTIONS.get(backend, {})
+    # An option given in `XLA_FLAGS` is the user's choice and stays theirs: compiler
+    # options passed to `jax.jit` would override it for the fit's program.
+    options = {
+        name: value
+        for name, value in _COMPILER_OPTIONS.get(backend, {}).items()
+        if not _set_in_xla_flags(name)
+    }
     if options:
         try:  # probed once on a trivial program, on that backend
             x = jax.device_put(np.float32(0), jax.devices(backend)[0])
@@ -1193,8 +1208,9 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
     the fit is part of your program, compiled with your options, so pass these:
     `jax.jit(f, compiler_options=quatjax.splines.compiler_options())`. On CPU they
     turn off XLA's fusion emitters and compile at LLVM -O1: the fit compiles in
-    ~40% less time and runs as fast. Empty where no option is known to help, or
-    where this JAX or XLA does not take them.
+    ~40% less time and runs as fast. Options that `XLA_FLAGS` sets (read at the
+    first call) are left to it. Empty where no option is known to help, or where
+    this JAX or XLA does not take them.
     """
     return dict(_accepted_options(backend or jax.default_backend()))
 
