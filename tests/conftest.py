@@ -62,8 +62,9 @@ def pytest_unconfigure(config):
 
 # The order in which the two workers take the files (`--dist loadfile
 # --no-loadscope-reorder`): the longest first, so that no long file starts last while
-# the other worker idles (xdist's own order, by number of tests, ran the fit files and
-# the tutorials last: one worker busy 686 s, the other 574 s). Worker-seconds of one
+# the other worker idles (in xdist's own order, by number of tests, the fit files and
+# the tutorials ran last: the tests alone took 705 s for 1260 worker-seconds, where
+# 630 s would have been balanced). Worker-seconds of one
 # run (2-core machine): the fit files and test_splines 140-160 each, test_sharding 72,
 # the tutorials 9-66, the other tests 0-59; a file not named here runs after these.
 LONGEST_FIRST = (

@@ -191,11 +191,11 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     assert steps <= (8 if step == 60 else 25), steps
     assert hessians <= (1 if step == 60 else steps), hessians
     lm = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12, linear_solver=qs.BlockTridiagonalNormal())
-    # The reference's values are compared, not its flag: at the optimum the trust region
-    # can reject every step for rounding and never stop (seen at 60 degrees under the
-    # test run's -O0 code generation: 2000 steps, J equal to 2e-16, the velocities to
-    # 7e-11, for any tolerance from 1e-12 to 1e-9; 19-26 steps at -O1).
-    ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=2000, throw=False)
+    # The reference's values are compared, not its flag: at the optimum it may never meet
+    # its stopping test (at 60 degrees under the test run's -O0 code generation it ran
+    # all 2000 steps of a trial for any tolerance from 1e-12 to 1e-9, with J equal to
+    # 2e-16 and the velocities to 7e-11; 19-26 steps at -O1, 91-95 at 175 degrees).
+    ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=400, throw=False)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
     np.testing.assert_allclose(c.velocities, ref.velocities, atol=1e-6)
 
