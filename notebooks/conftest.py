@@ -22,7 +22,9 @@ def pytest_runtest_call(item):
     flags = os.environ.get("QUATJAX_TEST_XLA_FLAGS")
     if not flags or item.path.name not in RUN_AT_XLA_DEFAULTS:
         return (yield)
-    # the kernel starts inside this call and takes the environment as it is then
+    # the kernel starts inside this call and takes the environment as it is then (the
+    # same stripping as `tests/helpers.xla_flags_as_shipped`, which this folder cannot
+    # import when run on its own)
     saved = os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = " ".join(saved.replace(flags, "").split())
     try:

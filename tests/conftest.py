@@ -19,10 +19,11 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # tolerances are far above rounding). They set the two options of the fit's own
 # `quatjax.splines.compiler_options()`, which then leaves them to `XLA_FLAGS`: eager
 # fits compile at -O0 too. `QUATJAX_TEST_XLA_DEFAULTS=1` runs everything at XLA's
-# defaults (and eager fits with their shipped options), and tests/test_sharding.py
-# runs its subprocess there. Set here, at
-# import, so that every process of the run (workers, notebook kernels, the CLI's
-# subprocesses) has them before its XLA backend starts.
+# defaults (and eager fits with their shipped options); tests/test_sharding.py and the
+# CLI's main-job test run their subprocesses there (`helpers.xla_flags_as_shipped`),
+# and notebooks/conftest.py the Julia-set tutorial. Set here, at import, so that every
+# process of the run (workers, notebook kernels, the CLI's subprocesses) has them
+# before its XLA backend starts.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 if os.environ.get("QUATJAX_TEST_XLA_DEFAULTS") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
@@ -64,9 +65,9 @@ def pytest_unconfigure(config):
 # --no-loadscope-reorder`): the longest first, so that no long file starts last while
 # the other worker idles (in xdist's own order, by number of tests, the fit files and
 # the tutorials ran last: the tests alone took 705 s for 1260 worker-seconds, where
-# 630 s would have been balanced). Worker-seconds of one
-# run (2-core machine): the fit files and test_splines 140-160 each, test_sharding 72,
-# the tutorials 9-66, the other tests 0-59; a file not named here runs after these.
+# 630 s would have been balanced). Worker-seconds of one run (2-core machine): the fit
+# files and test_splines 140-160 each, test_sharding 72, the tutorials 9-66, the other
+# tests 0-59; a file not named here runs after these.
 LONGEST_FIRST = (
     "tests/test_newton.py",
     "tests/test_splines.py",

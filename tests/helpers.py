@@ -16,6 +16,15 @@ BATCH_SHAPES = [(), (1,), (3, 1, 2, 1)]
 jit_with_options = functools.partial(jax.jit, compiler_options=qs.compiler_options())
 
 
+def xla_flags_as_shipped(env) -> str:
+    """`env["XLA_FLAGS"]` without the test run's own flags (`conftest.py`), for a
+    subprocess that compiles at XLA's defaults and the fit's own options, as for a user."""
+    flags = env.get("XLA_FLAGS", "")
+    if env.get("QUATJAX_TEST_XLA_FLAGS"):
+        flags = flags.replace(env["QUATJAX_TEST_XLA_FLAGS"], "")
+    return " ".join(flags.split())
+
+
 def random_quats(rng: np.random.Generator, shape=(), dtype=np.float64) -> np.ndarray:
     g = rng.normal(size=tuple(shape) + (4,))
     return (g / np.linalg.norm(g, axis=-1, keepdims=True)).astype(dtype)

@@ -13,6 +13,8 @@ from scipy.spatial.transform import Rotation as R
 from quatjax import io
 from quatjax._cli import main
 
+from .helpers import xla_flags_as_shipped
+
 
 def run(args, cwd, own_cache=False, as_shipped=False):
     """`python -m quatjax ARGS` in `cwd`; `own_cache`: without the suite's JAX cache;
@@ -21,8 +23,8 @@ def run(args, cwd, own_cache=False, as_shipped=False):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     if own_cache:
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    if as_shipped and env.get("QUATJAX_TEST_XLA_FLAGS"):
-        env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(env["QUATJAX_TEST_XLA_FLAGS"], "")
+    if as_shipped:
+        env["XLA_FLAGS"] = xla_flags_as_shipped(env)
     return subprocess.run(
         [sys.executable, "-m", "quatjax", *args],
         cwd=cwd,

@@ -12,6 +12,8 @@ import subprocess
 import sys
 import textwrap
 
+from .helpers import xla_flags_as_shipped
+
 SCRIPT = textwrap.dedent(
     """
     import jax
@@ -103,10 +105,7 @@ SCRIPT = textwrap.dedent(
 def test_sharded_ops_and_fits_equal_single_device():
     env = dict(os.environ)
     # at XLA's default code generation, not the test run's faster flags (`conftest.py`)
-    flags = env.get("XLA_FLAGS", "")
-    if env.get("QUATJAX_TEST_XLA_FLAGS"):
-        flags = flags.replace(env["QUATJAX_TEST_XLA_FLAGS"], "")
-    env["XLA_FLAGS"] = flags + " --xla_force_host_platform_device_count=4"
+    env["XLA_FLAGS"] = xla_flags_as_shipped(env) + " --xla_force_host_platform_device_count=4"
     env["JAX_PLATFORMS"] = "cpu"
     p = subprocess.run(
         [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900
