@@ -180,6 +180,52 @@ def test_block_thomas_equals_the_dense_solve(b):
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
 
 
+def _dense_blocks(blocks) -> np.ndarray:
+    diag, lower, upper = (np.asarray(b) for b in blocks)
+    n, b = diag.shape[:2]
+    dense = np.zeros((n * b, n * b))
+    for i in range(n):
+        dense[i * b : i * b + b, i * b : i * b + b] = diag[i]
+        if i < n - 1:
+            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = upper[i]
+            dense[(i + 1) * b : (i + 2) * b, i * b : i * b + b] = lower[i + 1]
+    return dense
+
+
+def test_solver_units_condition_the_hessian_whatever_the_intervals():
+    """`_unknown_scale`: at even intervals `h` the units are `1/h`, `1/h^2` and 1; with
+    intervals from ~1 ms to ~10 s the Hessian the solver sees stays well conditioned
+    (measured: 2.4e4 here, against 3.9e15 in the units scaled by the mean interval beside
+    each key, which are the same at even intervals)."""
+    h = 0.4
+    units = np.asarray(m._unknown_scale(jnp.arange(5.0) * h))
+    np.testing.assert_allclose(units[:, 0:3], 1.0 / h, rtol=1e-14)
+    np.testing.assert_allclose(units[:, 3:6], 1.0 / h**2, rtol=1e-14)
+    np.testing.assert_allclose(units[:, 6:], 1.0, rtol=1e-14)
+
+    rng = np.random.default_rng(5)
+    n = 12
+    dt = 10.0 ** rng.uniform(-3, 1, n - 1)
+    assert dt.max() / dt.min() > 1e3
+    times = jnp.asarray(np.concatenate([[0.0], np.cumsum(dt)]))
+    keys = qs._curve.unflip(jnp.asarray(walk(n, 5, seed=3)[1]))
+    mask = np.zeros((n, m.BLOCK), bool)
+    mask[-1, 6:] = True
+    mask[[0, -1], 3:6] = True
+    problem = m._Problem(times, keys, jnp.asarray(mask), jnp.zeros((n, m.BLOCK)))
+    y = m._flat_start(problem) / problem.scale
+    free = ~mask.reshape(-1)
+    hess = _dense_blocks(m._newton_hessian(y, problem))[np.ix_(free, free)]
+    assert np.linalg.cond(hess) < 1e6, np.linalg.cond(hess)
+    # in the units of the mean interval beside each key, the same problem's Hessian
+    # is nearly singular to float64
+    old = np.asarray(problem.scale).copy()
+    hbar = 0.5 * (np.concatenate([dt[:1], dt]) + np.concatenate([dt, dt[-1:]]))[:, None]
+    old[:, 0:3], old[:, 3:6], old[:, 6:] = 1.0 / hbar, 1.0 / hbar**2, 1.0
+    ratio = (old / np.asarray(problem.scale)).reshape(-1)[free]
+    assert np.linalg.cond(hess * ratio[:, None] * ratio[None, :]) > 1e12
+
+
 @pytest.mark.parametrize("step", [60, 175])
 def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     times, keys = walk(N_KEYS, step, seed=12)

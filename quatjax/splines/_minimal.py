@@ -721,28 +721,9 @@ class _Problem(eqx.Module):
 
     @property
     def scale(self) -> Array:
-        """`(n, BLOCK)` units of the unknowns: the solver works on `x / scale`.
-
-        `omega` in units of `1 / hbar`, `alpha` of `1 / hbar^2` (hbar: the mean of the
-        intervals beside each key), bubbles (already dimensionless) as they are. With
-        the residuals scaled by `T^1.5` (`T` the mean interval) the solver's problem
-        does not depend on the unit of time: the damping `lambda I` of `BlockNewton`
-        (or of a Levenberg-Marquardt solver) is compared with a Hessian of order
-        one. Measured before this scaling (optimistix's Levenberg-Marquardt), with
-        the same keys at times in s/120, s/30, s and 30 s: 20-88 steps at 10-150
-        degree steps, the fewest at seconds.
-        """
-        h = jnp.diff(self.times)
-        hbar = 0.5 * (jnp.concatenate([h[:1], h]) + jnp.concatenate([h, h[-1:]]))[:, None]
-        one = jnp.ones((h.shape[0] + 1, BLOCK - 6), h.dtype)
-        return jnp.concatenate(
-            [
-                jnp.broadcast_to(1.0 / hbar, (hbar.shape[0], 3)),
-                jnp.broadcast_to(1.0 / hbar**2, (hbar.shape[0], 3)),
-                one,
-            ],
-            axis=1,
-        )
+        """`(n, BLOCK)` units of the unknowns: the solver works on `x / scale`
+        (`_unknown_scale`)."""
+        return _unknown_scale(self.times)
 
     @property
     def residual_scale(self) -> Array:
@@ -779,6 +760,59 @@ class _Problem(eqx.Module):
     def scaled_objective(self, y: Array) -> Array:
         res = self.scaled_residuals(y)
         return 0.5 * jnp.sum(res * res)
+
+
+def _unknown_scale(times: Array) -> Array:
+    """`(n, BLOCK)` units of the unknowns at keys `times`: the solvers work on `x / scale`.
+
+    Chosen so that the Hessian of the energy in `x / scale`, with the residuals
+    scaled by `T^1.5` (`T` the mean interval), has a diagonal of order one at every
+    key, whatever the intervals beside it. The flat (small-step) energy of a segment
+    of length `h` is `h^-3 int_0^1 |r_uu|^2 du`, a quadratic form in its data `h
+    omega`, `h^2 alpha`, `delta` and the bubbles, so its curvature is `~ 1/h` in
+    either key's `omega`, `~ h` in `alpha` and `~ h^-3` in the bubbles: `omega` is
+    in units of `(T^3 mean(1/h))^-1/2` and `alpha` of `(T^3 mean(h))^-1/2`, the means
+    over the one or two intervals beside the key, and each segment's bubbles in
+    `(h / T)^1.5`. With even intervals that is `1/h`, `1/h^2` and 1. The solver's
+    problem then does not depend on the unit of time, and the damping `lambda I`
+    of `BlockNewton` (or of a Levenberg-Marquardt solver) is compared with a
+    Hessian of order one.
+
+    Measured against the previous units (`omega hbar`, `alpha hbar^2`, `hbar` the mean
+    interval beside a key, bubbles as they are; the same at even intervals): 12 keys
+    with intervals from 1.5 ms to 10 s and 5-degree steps, Hessian condition 1.3e4
+    against 2e15 at the flat start; over 30 key sets (6 and 20 keys, 5-175 degree
+    steps) per spread of the intervals, `10^U(-0.5, 0)`: 203 steps against 216,
+    `10^U(-1, 0)`: 291 against 312 (one to two fewer at 5-30 degrees), `10^U(-1.5,
+    0)` and `10^U(-2, 0)`: 1032 and 2909 against 1048 and 2860, with the same 2 and
+    9 sets not converged in 256 steps (large steps beside much longer intervals,
+    where segments wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses
+    the gradient's by up to a third: Newton then converges linearly; a 12-node
+    Hessian converged all but one, in 462 and 1327 steps, but made fits at even
+    intervals 15-35% slower); the fit table's 12 walks 113 steps either way, 43
+    Hessians against 39; 1000 vmapped fits of 20 keys at 60 degrees 6.07 evaluations
+    and 1.00 Hessians each on average against 6.41 and 1.05. J equal to 1e-15.
+    (Before any units: optimistix's Levenberg-Marquardt took 20-88 steps for the
+    same keys at times in s/120, s/30, s and 30 s, the fewest at seconds.)
+    """
+    h = jnp.diff(times)
+    t3 = jnp.mean(h) ** 3
+
+    def beside(v):  # mean over the one or two intervals beside each key
+        return 0.5 * (jnp.concatenate([v[:1], v]) + jnp.concatenate([v, v[-1:]]))[:, None]
+
+    w = jax.lax.rsqrt(t3 * beside(1.0 / h))
+    a = jax.lax.rsqrt(t3 * beside(h))
+    b = (jnp.concatenate([h, h[-1:]]) ** 3 / t3) ** 0.5  # the last key's: pinned, unused
+    n = h.shape[0] + 1
+    return jnp.concatenate(
+        [
+            jnp.broadcast_to(w, (n, 3)),
+            jnp.broadcast_to(a, (n, 3)),
+            jnp.broadcast_to(b[:, None], (n, BLOCK - 6)),
+        ],
+        axis=1,
+    )
 
 
 def _key_deltas(keys: Array) -> Array:
