@@ -797,14 +797,15 @@ def _unknown_scale(times: Array) -> Array:
     same keys at times in s/120, s/30, s and 30 s, the fewest at seconds.)
     """
     h = jnp.diff(times)
-    t3 = jnp.mean(h) ** 3
+    mean = jnp.mean(h)
+    rel = h / mean
 
     def beside(v):  # mean over the one or two intervals beside each key
         return 0.5 * (jnp.concatenate([v[:1], v]) + jnp.concatenate([v, v[-1:]]))[:, None]
 
-    w = jax.lax.rsqrt(t3 * beside(1.0 / h))
-    a = jax.lax.rsqrt(t3 * beside(h))
-    b = (jnp.concatenate([h, h[-1:]]) ** 3 / t3) ** 0.5  # the last key's: pinned, unused
+    w = jax.lax.rsqrt(beside(1.0 / rel)) / mean
+    a = jax.lax.rsqrt(beside(rel)) / (mean * mean)
+    b = jnp.concatenate([rel, rel[-1:]]) ** 1.5  # the last key's: pinned, unused
     n = h.shape[0] + 1
     return jnp.concatenate(
         [
