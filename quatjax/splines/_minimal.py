@@ -714,16 +714,14 @@ class _Problem(eqx.Module):
     # `Log(q_i^-1 q_i+1)` `(n-1, 3)`, once: as a property, recomputed by every evaluation
     # of the energy and its derivatives (four traces of it in a fit, each in the program)
     deltas: Array
+    # `(n, BLOCK)` units of the unknowns: the solver works on `x / scale`
+    # (`_unknown_scale`); once, for the same reason
+    scale: Array
 
     def __init__(self, times: Array, keys: Array, mask: Array, fixed: Array):
         self.times, self.keys, self.mask, self.fixed = times, keys, mask, fixed
         self.deltas = _key_deltas(keys)
-
-    @property
-    def scale(self) -> Array:
-        """`(n, BLOCK)` units of the unknowns: the solver works on `x / scale`
-        (`_unknown_scale`)."""
-        return _unknown_scale(self.times)
+        self.scale = _unknown_scale(times)
 
     @property
     def residual_scale(self) -> Array:
