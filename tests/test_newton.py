@@ -128,18 +128,25 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     assert float(jnp.max(jnp.abs(gn - ref_h)) / jnp.max(jnp.abs(ref_h))) > 1e-3
 
 
+def _dense_blocks(blocks) -> np.ndarray:
+    """The dense matrix of block-tridiagonal `(diag, lower, upper)`, `(n, b, b)` each."""
+    diag, lower, upper = (np.asarray(b) for b in blocks)
+    n, b = diag.shape[:2]
+    dense = np.zeros((n * b, n * b))
+    for i in range(n):
+        dense[i * b : i * b + b, i * b : i * b + b] = diag[i]
+        if i < n - 1:
+            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = upper[i]
+            dense[(i + 1) * b : (i + 2) * b, i * b : i * b + b] = lower[i + 1]
+    return dense
+
+
 def test_block_matvec_is_the_dense_product():
     rng = np.random.default_rng(2)
     n, b = 5, 3
     diag, lower, upper = (jnp.asarray(rng.normal(size=(n, b, b))) for _ in range(3))
     lower, upper = lower.at[0].set(0.0), upper.at[-1].set(0.0)
-    dense = np.zeros((n * b, n * b))
-    for i in range(n):
-        dense[i * b : i * b + b, i * b : i * b + b] = diag[i]
-        if i > 0:
-            dense[i * b : i * b + b, (i - 1) * b : i * b] = lower[i]
-        if i < n - 1:
-            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = upper[i]
+    dense = _dense_blocks((diag, lower, upper))
     v = rng.normal(size=(n, b))
     np.testing.assert_allclose(
         block_matvec((diag, lower, upper), jnp.asarray(v)).reshape(-1), dense @ v.reshape(-1)
@@ -168,28 +175,10 @@ def test_block_thomas_equals_the_dense_solve(b):
     blocks = [rng.normal(size=(n, b, b)) for _ in range(3)]
     blocks[0] += 4.0 * b * np.eye(b)  # diagonally dominant, as the warm start's system
     blocks[1][0], blocks[2][-1] = 0.0, 0.0
-    dense = np.zeros((n * b, n * b))
-    for i in range(n):
-        dense[i * b : i * b + b, i * b : i * b + b] = blocks[0][i]
-        if i > 0:
-            dense[i * b : i * b + b, (i - 1) * b : i * b] = blocks[1][i]
-        if i < n - 1:
-            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = blocks[2][i]
+    dense = _dense_blocks(blocks)
     rhs = rng.normal(size=(n, b))
     got = block_thomas(*(jnp.asarray(m) for m in blocks), jnp.asarray(rhs))
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
-
-
-def _dense_blocks(blocks) -> np.ndarray:
-    diag, lower, upper = (np.asarray(b) for b in blocks)
-    n, b = diag.shape[:2]
-    dense = np.zeros((n * b, n * b))
-    for i in range(n):
-        dense[i * b : i * b + b, i * b : i * b + b] = diag[i]
-        if i < n - 1:
-            dense[i * b : i * b + b, (i + 1) * b : (i + 2) * b] = upper[i]
-            dense[(i + 1) * b : (i + 2) * b, i * b : i * b + b] = lower[i + 1]
-    return dense
 
 
 def test_solver_units_condition_the_hessian_whatever_the_intervals():
