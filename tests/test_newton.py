@@ -10,6 +10,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 
+import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import block_thomas
@@ -233,6 +234,22 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=400, throw=False)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
     np.testing.assert_allclose(c.velocities, ref.velocities, atol=1e-6)
+
+
+def test_newton_stops_where_the_energy_reaches_its_rounding():
+    """Large steps beside much longer intervals: the solve reaches `f`'s rounding while
+    a nearly flat direction keeps its step above the tolerance. It stops there (two
+    Newton steps in a row predicting less than `eps |f|`) instead of running out of
+    steps (it ran all 256 before; with 1000 it still did not meet the step test)."""
+    n = 8
+    dt = 10.0 ** np.random.default_rng(1).uniform(-1.5, 0, n - 1)
+    times = np.concatenate([[0.0], np.cumsum(dt)])
+    keys = walk(n, 150, seed=1)[1]
+    c = qs.fit_minimal_acceleration(times, keys)
+    assert int(c.stats["num_steps"]) < 256
+    ref = qs.fit_minimal_acceleration(times, keys, max_steps=1000, throw=False)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-10)
+    assert float(jnp.max(qj.distance(c(jnp.asarray(times)), jnp.asarray(keys)))) < 1e-12
 
 
 def test_newton_recovers_from_a_bad_start():

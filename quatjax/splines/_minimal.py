@@ -783,9 +783,10 @@ def _unknown_scale(times: Array) -> Array:
     steps) per spread of the intervals, `10^U(-0.5, 0)`: 203 steps against 216,
     `10^U(-1, 0)`: 291 against 312 (one to two fewer at 5-30 degrees), `10^U(-1.5,
     0)` and `10^U(-2, 0)`: 1032 and 2909 against 1048 and 2860, with the same 2 and
-    9 sets not converged in 256 steps (large steps beside much longer intervals,
-    where segments wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses
-    the gradient's by up to a third: Newton then converges linearly; a 12-node
+    9 sets not converged in 256 steps (the 2 converge since `BlockNewton` stops at
+    the energy's rounding; large steps beside much longer intervals, where segments
+    wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses the gradient's
+    by up to a third: Newton then converges linearly; a 12-node
     Hessian converged all but one, in 462 and 1327 steps, but made fits of 100 and
     1000 keys and the 1000 x 20 batch 14-37% slower); the fit table's 12 walks 113
     steps either way, 43 Hessians against 39; 1000 vmapped fits of 20 keys at 60

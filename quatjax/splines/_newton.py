@@ -86,6 +86,7 @@ class _State(eqx.Module):
     num_accepted_steps: Int[Array, ""]
     fresh: Bool[Array, ""]  # evaluate the Hessian at the next point
     num_hessians: Int[Array, ""]
+    at_floor: Bool[Array, ""]  # the last step's Newton decrease was within f's rounding
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -106,7 +107,19 @@ class BlockNewton(optx.AbstractMinimiser):
       with the unknowns 3.6e-9 instead of 5e-10 from a 1e-13 solve (the solver's
       units) and a clamped 100-degree walk's coefficients 7e-8 instead of 4e-10, for
       one evaluation in seven at 60 degrees; with the gradient's contraction as
-      `theta`, fits stopped up to 4e-7 from the limit.)
+      `theta`, fits stopped up to 4e-7 from the limit.) Third, a solve whose `f`
+      has reached its rounding stops: when two accepted Newton steps in a row, each
+      undamped and on a Hessian evaluated at its point, predict a decrease below
+      `eps |f|`. That is where ill-conditioned problems stall, the step along a
+      nearly flat direction above the tolerance while `f` no longer changes; their
+      unknowns are then determined only as well as that direction allows. Measured
+      on the spline energy: of 30 key sets with large steps beside intervals up to
+      30x longer, the 2 that had run all 256 steps stopped after 247 and 63 (J of two
+      other such sets within 1e-11 of 1000-step solves); the fit's 12 walks took the
+      same 113 steps; walks of 10 and 100 keys ended within 2.3e-10 of a 1e-13
+      Newton solve (4e-11 without the test), uneven ones within 7e-9 (5e-9). With
+      the bound at `100 eps |f|` they ended up to 3e-10 (3e-7) from it, and with
+      that bound after one such step instead of two, 2.7e-8 (1.3e-6).
     - `initial_damping`: `lambda` of the first step.
     - `decrease`, `increase`: `lambda` is divided by `decrease` after a step that
       the quadratic model predicted well (actual over predicted change > 0.99)
@@ -178,6 +191,7 @@ class BlockNewton(optx.AbstractMinimiser):
             num_accepted_steps=jnp.array(0),
             fresh=jnp.array(True),
             num_hessians=jnp.array(0),
+            at_floor=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state: _State, tags):
@@ -252,6 +266,12 @@ class BlockNewton(optx.AbstractMinimiser):
         newton = accept & undamped & jnp.all(jnp.isfinite(step))
         terminate = accept & ~state.first_step & small(diff, actual)
         terminate = terminate | (newton & small(step, predicted_next))
+        # Or when two accepted Newton steps in a row, each on a Hessian evaluated at its
+        # point, predict a decrease within the rounding of `f` (`eps |f|`): `f` is
+        # then at its floor, and more steps do not change it (class docstring).
+        floor = jnp.finfo(y.dtype).eps * jnp.abs(f_new)
+        floor_now = refresh & newton & (predicted_next <= 0) & (-predicted_next <= floor)
+        terminate = terminate | (floor_now & state.at_floor)
         # Keep the Hessian for the next evaluation while the gradient contracts
         # by `reuse` per accepted step (and after the first, a full Newton step).
         contracted = self.norm(grad_new) <= self.reuse * self.norm(state.grad)
@@ -271,6 +291,7 @@ class BlockNewton(optx.AbstractMinimiser):
             num_accepted_steps=state.num_accepted_steps + accept.astype(int),
             fresh=fresh,
             num_hessians=state.num_hessians + refresh.astype(int),
+            at_floor=floor_now,
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
