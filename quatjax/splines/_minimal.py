@@ -786,12 +786,12 @@ def _unknown_scale(times: Array) -> Array:
     9 sets not converged in 256 steps (the 2 converge since `BlockNewton` stops at
     the energy's rounding; large steps beside much longer intervals, where segments
     wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses the gradient's
-    by up to a third: Newton then converges linearly; a 12-node
-    Hessian converged all but one, in 462 and 1327 steps, but made fits of 100 and
-    1000 keys and the 1000 x 20 batch 14-37% slower); the fit table's 12 walks 113
-    steps either way, 43 Hessians against 39; 1000 vmapped fits of 20 keys at 60
-    degrees 6.07 evaluations and 1.00 Hessians each on average against 6.41 and 1.05.
-    J equal to 1e-15.
+    by up to a third: Newton then converges linearly; a 12-node Hessian converged all
+    but one, in 462 and 1327 steps, but made fits of 100 and 1000 keys and the 1000 x
+    20 batch 14-37% slower); 12 walks of 10-1000 keys at 10-175 degrees 113 steps
+    either way, 43 Hessians against 39; 1000 vmapped fits of 20 keys at 60 degrees
+    6.07 evaluations and 1.00 Hessians each on average against 6.41 and 1.05. J equal
+    to 1e-15.
     (Before any units: optimistix's Levenberg-Marquardt took 20-88 steps for the
     same keys at times in s/120, s/30, s and 30 s, the fewest at seconds.)
     """
