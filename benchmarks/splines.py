@@ -214,7 +214,59 @@ def bench_batch(batch: int, n: int):
         out[f"{name}_compile_s"] = time.perf_counter() - t0
         out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
         out[f"{name}_speedup"] = t_scipy / out[f"{name}_s"]
+    if jax.default_backend() == "cpu":
+        devices = max(d for d in range(1, cpu_cores() + 1) if batch % d == 0)
+        if devices > 1:
+            out["sharded_devices"] = devices
+            out.update(sharded_batch_in_new_process(batch, n, devices))
+            out["sharded_speedup"] = t_scipy / out["sharded_s"]
     return out
+
+
+def cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+# The vmapped batch with its batch axis sharded over one CPU device per core (XLA fixes
+# the device count when JAX starts, hence a new process); the same keys as `bench_batch`.
+_SHARDED_BATCH = """
+import json, sys, time
+sys.path.insert(0, {here!r})
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from splines import median_time, qs, walk
+data = [walk({n}, 60, seed=1000 + i) for i in range({batch})]
+shard = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), P("batch"))
+times = jax.device_put(jnp.asarray(np.stack([d[0] for d in data])), shard)
+keys = jax.device_put(jnp.asarray(np.stack([d[1] for d in data])), shard)
+fit = jax.jit(
+    jax.vmap(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients),
+    compiler_options=qs.compiler_options(),
+)
+t0 = time.perf_counter()
+compiled = fit.lower(times, keys).compile()
+compile_s = time.perf_counter() - t0
+run_s = median_time(lambda: jax.block_until_ready(compiled(times, keys)), 3)
+assert len(jax.devices()) == {devices}
+print(json.dumps({{"sharded_s": run_s, "sharded_compile_s": compile_s}}))
+"""
+
+
+def sharded_batch_in_new_process(batch: int, n: int, devices: int) -> dict:
+    env = dict(os.environ)
+    flag = f"--xla_force_host_platform_device_count={devices}"
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flag).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    script = _SHARDED_BATCH.format(here=HERE, n=n, batch=batch, devices=devices)
+    out = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 # A new process's first eager fit (10 keys, 60-degree steps): import first, then the fit
@@ -400,7 +452,16 @@ def markdown(results) -> str:
         f"(compile, with `compiler_options()`, {b['vmap_compile_s']:.1f} s, "
         f"{b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
-        f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x).\n"
+        f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x)"
+        + (
+            f"; the one vmapped fit with its batch axis sharded over {b['sharded_devices']} "
+            "CPU devices, one per core (`--xla_force_host_platform_device_count="
+            f"{b['sharded_devices']}`, a new process), {b['sharded_s']:.2f} s (compile "
+            f"{b['sharded_compile_s']:.1f} s, {b['sharded_speedup']:.2f}x)"
+            if "sharded_s" in b
+            else ""
+        )
+        + ".\n"
     )
     p = results.get("process")
     if p:

@@ -364,6 +364,26 @@ def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
         np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.parametrize(
+    ("rows", "most", "devices", "expected"),
+    [
+        (1000, 53, 1, (19, 53)),  # one device: as many chunks as `most` needs, padded
+        (9999, 1024, 1, (10, 1000)),
+        (1000, 53, 2, (20, 50)),  # several: a size that divides the rows and splits evenly
+        (1000, 53, 4, (25, 40)),
+        (998, 53, 2, (19, 54)),  # 998 = 2 x 499: padded, to a size that splits evenly
+        (8, 2, 4, (2, 4)),  # the sharding test's: two chunks of four members
+        (3, 2, 4, (1, 4)),  # one chunk: no `lax.map`
+    ],
+)
+def test_chunks_split_evenly_over_devices(rows, most, devices, expected):
+    k, size = m._chunks(rows, most, devices)
+    assert (k, size) == expected
+    assert k * size >= rows and (k == 1 or (k - 1) * size < rows)  # no chunk of padding only
+    if devices > 1 and k > 1:
+        assert size % devices == 0
+
+
 def test_block_newton_with_the_hessian_from_fn():
     """Both protocols on a small convex problem: `fn` gives the Hessian (Newton at every
     step), or `hessian=` gives it apart (chord steps); the same minimum."""

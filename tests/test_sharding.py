@@ -71,9 +71,11 @@ SCRIPT = textwrap.dedent(
     at_keys = np.asarray(single[:, ::8])  # ts_ holds the key times at every 8th sample
     err = np.minimum(np.abs(at_keys - keys), np.abs(at_keys + keys)).max()
     assert err < 1e-12, ("fits through their keys", err)
-    # one vmapped solve (32 segments), and the solves in strided chunks of two members
-    # (`_minimal._solve_members`, as for batches above ~1024 segments; the caches
-    # cleared, or the first program's batching would serve again)
+    # one vmapped solve (32 segments), and the solves in strided chunks (at most two
+    # members each, `_minimal._solve_members`, as for batches above ~1024 segments),
+    # which `_chunks` makes two of four, one per device each, so that XLA does not
+    # gather the batch; the caches cleared, or the first program's batching would serve
+    # again
     chunks = []
     map_in_chunks = qs._minimal._map_in_chunks
 
@@ -89,7 +91,11 @@ SCRIPT = textwrap.dedent(
             jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_)),
             compiler_options=qs.compiler_options(),
         )
-        sharded = fit(jax.device_put(times, shard), jax.device_put(keys, shard))
+        args = (jax.device_put(times, shard), jax.device_put(keys, shard))
+        sharded = fit(*args)
+        # each device solves its own members: no gathering of the batch
+        gathers = fit.lower(*args).compile().as_text().count(" all-gather(")
+        assert gathers == 0, (name, gathers)
         spec = sharded.sharding.spec
         assert isinstance(sharded.sharding, NamedSharding) and spec == P("batch"), (name, spec)
         err = float(jnp.max(jnp.abs(sharded - single)))

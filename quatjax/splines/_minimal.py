@@ -829,15 +829,16 @@ def _map_in_chunks(fn, xs, most: int, strided: bool = False):
     equal chunks of at most `most` through `lax.map`, the last row repeated to fill them
     (one compiled body, where `lax.map(..., batch_size=)` compiles a second one for the
     remainder). `strided`: chunk `j` takes rows `j, j + k, j + 2k, ...` of the `k`
-    chunks, so that each chunk spans a batch axis sharded in blocks over devices."""
+    chunks, so that each chunk spans a batch axis sharded in blocks over devices
+    (`_chunks`)."""
     s = jax.tree_util.tree_leaves(xs)[0].shape[0]
-    k = -(-s // most)
+    k, size = _chunks(s, most, jax.device_count() if strided else 1)
     if k == 1:
         return fn(xs)
-    size = -(-s // k)
 
     def fill(a):
-        a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (k * size - s, *a.shape[1:]))])
+        if k * size > s:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (k * size - s, *a.shape[1:]))])
         if strided:
             return jnp.swapaxes(a.reshape(size, k, *a.shape[1:]), 0, 1)
         return a.reshape(k, size, *a.shape[1:])
@@ -848,6 +849,29 @@ def _map_in_chunks(fn, xs, most: int, strided: bool = False):
 
     out = jax.lax.map(fn, jax.tree_util.tree_map(fill, xs))
     return jax.tree_util.tree_map(unfill, out)
+
+
+def _chunks(rows: int, most: int, devices: int = 1) -> tuple[int, int]:
+    """`(k, size)`: `k` chunks of `size` rows, about `most` at most, covering `rows`.
+
+    Where `devices > 1` (strided chunks of a batch that may be sharded in blocks over
+    that many devices), the fewest chunks from `ceil(rows / most)` up to twice that
+    whose size divides `rows` and is a multiple of `devices`, so that no row is padded
+    and each chunk splits evenly over the devices; failing that, the size rounded up
+    to a multiple of `devices`. Padding to a size that did not split made XLA's SPMD
+    partitioner gather the whole batch on every device and solve all of it on each:
+    1000 fits of 20 keys on two CPU devices (jit, batch axis sharded) took 2.1-2.4 s
+    against 1.7-1.8 s on one device, and 1.10 s in 20 chunks of 50 (1.29-1.44 s
+    padded to 19 chunks of 54).
+    """
+    k = -(-rows // most)
+    if devices > 1 and k > 1:
+        for chunks in range(k, 2 * k):
+            if rows % chunks == 0 and (rows // chunks) % devices == 0:
+                return chunks, rows // chunks
+        size = -(-rows // (k * devices)) * devices
+        return -(-rows // size), size
+    return k, -(-rows // k)
 
 
 def _by_chunks(fn, z: Array):
