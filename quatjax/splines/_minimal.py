@@ -852,13 +852,14 @@ def _map_in_chunks(fn, xs, most: int, strided: bool = False):
 
 
 def _chunks(rows: int, most: int, devices: int = 1) -> tuple[int, int]:
-    """`(k, size)`: `k` chunks of `size` rows, about `most` at most, covering `rows`.
+    """`(k, size)`: `k` chunks of `size` rows covering `rows`, `size <= most` on one device.
 
     Where `devices > 1` (strided chunks of a batch that may be sharded in blocks over
-    that many devices), the fewest chunks from `ceil(rows / most)` up to twice that
-    whose size divides `rows` and is a multiple of `devices`, so that no row is padded
-    and each chunk splits evenly over the devices; failing that, the size rounded up
-    to a multiple of `devices`. Padding to a size that did not split made XLA's SPMD
+    that many devices), the fewest chunks, from `ceil(rows / most)` up to twice that,
+    that split `rows` exactly into chunks whose size is a multiple of `devices`, so
+    that no row is padded and each chunk splits evenly over the devices; failing that,
+    the size rounded up to a multiple of `devices` (which may exceed `most` where
+    `most < devices`). Padding to a size that did not split made XLA's SPMD
     partitioner gather the whole batch on every device and solve all of it on each:
     1000 fits of 20 keys on two CPU devices (jit, batch axis sharded) took 2.1-2.4 s
     against 1.7-1.8 s on one device, and 1.10 s in 20 chunks of 50 (1.29-1.44 s
