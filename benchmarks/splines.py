@@ -214,6 +214,13 @@ def bench_batch(batch: int, n: int):
         out[f"{name}_compile_s"] = time.perf_counter() - t0
         out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
         out[f"{name}_speedup"] = t_scipy / out[f"{name}_s"]
+    # one eager vmap, whose fits quatjax runs in parts on one thread per core (CPU)
+    eager = jax.vmap(lambda t, k: one((t, k)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(eager(tj, kj))
+    out["eager_first_s"] = time.perf_counter() - t0
+    out["eager_s"] = median_time(lambda: jax.block_until_ready(eager(tj, kj)), 3)
+    out["eager_speedup"] = t_scipy / out["eager_s"]
     if jax.default_backend() == "cpu":
         devices = max(d for d in range(1, cpu_cores() + 1) if batch % d == 0)
         if devices > 1:
@@ -453,6 +460,12 @@ def markdown(results) -> str:
         f"{b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
         f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x)"
+        + (
+            f"; one eager vmapped call (in parts, one thread per core) {b['eager_s']:.2f} s "
+            f"(its first call {b['eager_first_s']:.1f} s, {b['eager_speedup']:.2f}x)"
+            if "eager_s" in b
+            else ""
+        )
         + (
             f"; the one vmapped fit with its batch axis sharded over {b['sharded_devices']} "
             "CPU devices, one per core (`--xla_force_host_platform_device_count="

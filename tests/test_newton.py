@@ -4,6 +4,7 @@ import functools
 from fractions import Fraction
 from math import factorial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -315,6 +316,7 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
 
     monkeypatch.setattr(m, "CHUNK", 23)  # 11 segments per fit: 2 members per chunk
     monkeypatch.setattr(m, "_map_in_chunks", spy)
+    monkeypatch.setattr(m, "_cores", lambda: 1)  # one program (no parts on threads)
     batch = [walk(N_KEYS, step, seed=40 + i) for i, step in enumerate((20, 60, 100, 140, 170))]
     times = jnp.asarray(batch[0][0])
     keys = jnp.stack([jnp.asarray(b[1]) for b in batch])
@@ -345,6 +347,47 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
     eps = 1e-6
     diff = total(keys + eps * dk, rates + eps * dv) - total(keys - eps * dk, rates - eps * dv)
     np.testing.assert_allclose(slope, diff / (2 * eps), rtol=1e-6)
+
+
+def test_eager_vmapped_fits_split_over_cores(monkeypatch):
+    """Under one eager `jax.vmap` on CPU with at least `2 CHUNK` segments, the batch runs
+    in equal parts, one thread per core (`_on_cores`): with `CHUNK = 23` and two cores,
+    five fits of 12 keys (55 segments) in two parts of three (the last member repeated);
+    members equal to single fits and in order, with the times shared; a bad member still
+    raises; nested vmaps and fits inside a `jit` stay one program."""
+    parts = []
+    original = m._in_threads
+
+    def spy(batched, arrays, fixed, workers):
+        parts.append((arrays[0].shape[0], workers))
+        return original(batched, arrays, fixed, workers)
+
+    monkeypatch.setattr(m, "CHUNK", 23)
+    monkeypatch.setattr(m, "_cores", lambda: 2)
+    monkeypatch.setattr(m, "_in_threads", spy)
+    batch = [walk(N_KEYS, step, seed=50 + i) for i, step in enumerate((20, 60, 100, 140, 170))]
+    times = jnp.asarray(batch[0][0])
+    keys = jnp.stack([jnp.asarray(b[1]) for b in batch])
+    fitted = jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))(times, keys)
+    assert parts == [(5, 2)], parts
+    assert fitted.coefficients.shape == (5, N_KEYS - 1, m.DEGREE + 1, 3)
+    assert fitted.stats["num_steps"].shape == (5,) and np.all(fitted.stats["max_steps"] == 256)
+    for i in range(5):
+        one = qs.fit_minimal_acceleration(times, keys[i])
+        np.testing.assert_allclose(fitted.coefficients[i], one.coefficients, atol=1e-8)
+        np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-8)
+    # the checks of every part, raised after they return
+    bad = jnp.stack([jnp.asarray(batch[0][0])] * 5).at[3, 4].set(batch[0][0][3])
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
+        jax.vmap(qs.fit_minimal_acceleration)(bad, keys)
+    assert len(parts) == 2, parts
+    # nested vmaps, and a jitted vmap: one program, no threads
+    nested = jax.vmap(jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0)), in_axes=(None, 0))
+    twice = nested(times, jnp.stack([keys, keys]))
+    np.testing.assert_allclose(twice.coefficients[1], fitted.coefficients, atol=1e-8)
+    jitted = jit(jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0)))(times, keys)
+    np.testing.assert_allclose(jitted.coefficients, fitted.coefficients, atol=1e-8)
+    assert len(parts) == 2, parts
 
 
 def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):

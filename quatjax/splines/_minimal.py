@@ -49,9 +49,11 @@ solved by block Thomas), never by unrolling the solver.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import os
+import threading
 from typing import Any
 
 import equinox as eqx
@@ -1165,7 +1167,9 @@ def fit_minimal_acceleration(
 
     Under `jax.vmap` (many key sets of one length) the members' solves run together;
     on CPU, batches of more than ~1024 segments in all run in chunks of about that
-    many, which keeps the solver's work in the cache.
+    many, which keeps the solver's work in the cache, and under one eager `jax.vmap`
+    batches of at least ~2048 segments run in equal parts, one thread per core
+    (XLA's CPU code runs a fit on one core).
 
     An eager call (or one under eager `jax.vmap`s) runs one compiled program, cached
     by shapes, dtypes and options, and compiled with `compiler_options()` (on CPU:
@@ -1278,13 +1282,17 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
 @functools.cache
 def _top_level_fit(backend: str):
     """The fit as one program compiled with `compiler_options(backend)`, its run-time
-    checks raised after it returns (`_deferred_fit`)."""
+    checks raised after it returns (`_deferred_fit`); under one eager `jax.vmap` on CPU,
+    large batches split over the cores (`_on_cores`)."""
     options = compiler_options(backend)
-    program = eqx.filter_jit(_deferred_fit, **({"compiler_options": options} if options else {}))
+    jit_options = {"compiler_options": options} if options else {}
+    program = eqx.filter_jit(_deferred_fit, **jit_options)
+    in_axes = (0, 0, None, 0, 0, None, None, None)
+    batched = eqx.filter_jit(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), **jit_options)
 
     def fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
-        curve, failed, index, unsolved = program(
-            times, keys, mask, v0, v1, solver, max_steps, throw
+        curve, failed, index, unsolved = _on_cores(
+            program, batched, (times, keys, v0, v1), (mask, solver, max_steps, throw)
         )
         # The checks the program made, raised here by `equinox` (so that `EQX_ON_ERROR`
         # applies as inside a program and a vmapped batch raises if any member failed).
@@ -1299,6 +1307,142 @@ def _top_level_fit(backend: str):
 
     fit.program, fit.compiler_options = program, options
     return fit
+
+
+def _cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@functools.cache
+def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="quatjax-fit")
+
+
+_SEEN: set = set()  # the batched programs `_on_cores` has run (compiled) once
+_SEEN_LOCK = threading.Lock()
+
+
+def _on_cores(program, batched, data: tuple, fixed: tuple):
+    """`program(times, keys, mask, v0, v1, solver, max_steps, throw)` with `data = (times,
+    keys, v0, v1)` and `fixed` the rest; under one eager `jax.vmap` on CPU with at least
+    `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core.
+
+    XLA's CPU code runs a fit on one core (a 10^4-key fit and 1000 vmapped fits of 20
+    keys took the same time under `taskset -c 0`), and two independent loops in one
+    program do not run concurrently; two threads running one compiled program do. So
+    under one eager `vmap` (whose batched values are concrete) each part runs `batched`
+    (the fit under `eqx.filter_vmap`, one compiled program per part shape) in its own
+    thread, and the results return to the `vmap` as its batched values. Inside a `jit`,
+    nested `vmap`s or other transformations the fit stays one program. Each part
+    decides its solver's Hessian evaluations for itself, so members agree with single
+    fits to the solver's tolerance either way. (`jax.custom_batching.custom_vmap`
+    cannot serve: it traces its function, which nests the program's `jit` and its
+    compiler options.)
+    """
+    times, keys, v0, v1 = data
+    mask, solver, max_steps, throw = fixed
+    split = _eager_batch(data)
+    workers = 0
+    if split is not None:
+        trace, arrays = split
+        size = arrays[0].shape[0]
+        segments = size * max(1, arrays[1].shape[1] - 1)  # arrays[1]: the keys, (B, n, 4)
+        workers = min(_cores(), segments // CHUNK, size)
+    if workers < 2:
+        return program(times, keys, mask, v0, v1, solver, max_steps, throw)
+    from jax._src import core
+    from jax._src.interpreters import batching
+
+    with core.set_current_trace(trace.parent_trace):  # the parts run eagerly
+        dynamic, static = _in_threads(batched, arrays, fixed, workers)
+    dynamic = jax.tree_util.tree_map(lambda v: batching.BatchTracer(trace, v, 0), dynamic)
+    return eqx.combine(dynamic, static)
+
+
+def _eager_batch(data: tuple):
+    """`(trace, arrays)` where the fit runs under one eager `jax.vmap` on CPU: its trace
+    and `data`'s values with the batch along axis 0 (unbatched ones broadcast); `None`
+    elsewhere (and where JAX's internals have moved)."""
+    if jax.default_backend() != "cpu":
+        return None
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
+        trace = core.trace_ctx.trace
+        if not isinstance(trace, batching.BatchTrace):
+            return None
+        if not isinstance(trace.parent_trace, core.EvalTrace):
+            return None
+        if trace.axis_data.spmd_name is not None:
+            return None
+        size = trace.axis_data.size
+        values = []
+        for x in data:
+            axis = None
+            if isinstance(x, batching.BatchTracer) and x._trace is trace:
+                x, axis = x.val, x.batch_dim
+                axis = axis if isinstance(axis, int) else None  # an unbatched tracer
+            if isinstance(x, jax.core.Tracer):
+                return None
+            values.append((x, axis))
+        with core.set_current_trace(trace.parent_trace):  # concrete values, computed now
+            arrays = [
+                jnp.broadcast_to(x, (size, *np.shape(x)))
+                if axis is None
+                else jnp.moveaxis(x, axis, 0)
+                for x, axis in values
+            ]
+        return trace, arrays
+    except Exception:
+        return None
+
+
+def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
+    """`batched` on `workers` equal parts of `arrays` `(B, ...)`, each in its own thread:
+    `(dynamic, static)`, the outputs' array leaves concatenated back in order and the
+    rest (`stats["max_steps"]`, the result's type)."""
+    mask, solver, max_steps, throw = fixed
+    total = arrays[0].shape[0]
+    size = -(-total // workers)
+    pad = size * workers - total
+    if pad:
+        fill = [jnp.broadcast_to(a[-1:], (pad, *a.shape[1:])) for a in arrays]
+        arrays = [jnp.concatenate([a, f]) for a, f in zip(arrays, fill, strict=True)]
+
+    def one(i):
+        t, k, v0, v1 = (a[i * size : (i + 1) * size] for a in arrays)
+        # waited for in its thread: dispatched without waiting, the parts queue on the
+        # device one after another (measured: no faster than one part)
+        return jax.block_until_ready(batched(t, k, mask, v0, v1, solver, max_steps, throw))
+
+    # The first call of a part shape compiles: alone, so that the threads do not each
+    # compile the same program.
+    key = (
+        tuple((a.shape, a.dtype) for a in arrays),
+        workers,
+        mask.tobytes(),
+        solver,
+        max_steps,
+        throw,
+    )
+    try:
+        hash(key)
+    except TypeError:  # a solver with unhashable fields: its first part always alone
+        key = None
+    with _SEEN_LOCK:
+        outs = [one(0)] if key is None or key not in _SEEN else []
+        _SEEN.add(key)
+    outs += list(_pool(workers).map(one, range(len(outs), workers)))
+    parts = [eqx.partition(o, eqx.is_array) for o in outs]
+    dynamic = jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate(xs)[:total], *(p[0] for p in parts)
+    )
+    return dynamic, parts[0][1]
 
 
 _INPUT_CHECKS = (
