@@ -316,7 +316,7 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
 
     monkeypatch.setattr(m, "CHUNK", 23)  # 11 segments per fit: 2 members per chunk
     monkeypatch.setattr(m, "_map_in_chunks", spy)
-    monkeypatch.setattr(m, "_cores", lambda: 1)  # one program (no parts on threads)
+    monkeypatch.setenv("QUATJAX_FIT_THREADS", "1")  # one program (no parts on threads)
     batch = [walk(N_KEYS, step, seed=40 + i) for i, step in enumerate((20, 60, 100, 140, 170))]
     times = jnp.asarray(batch[0][0])
     keys = jnp.stack([jnp.asarray(b[1]) for b in batch])
@@ -364,6 +364,7 @@ def test_eager_vmapped_fits_split_over_cores(monkeypatch):
 
     monkeypatch.setattr(m, "CHUNK", 23)
     monkeypatch.setattr(m, "_cores", lambda: 2)
+    monkeypatch.delenv("QUATJAX_FIT_THREADS", raising=False)
     monkeypatch.setattr(m, "_in_threads", spy)
     batch = [walk(N_KEYS, step, seed=50 + i) for i, step in enumerate((20, 60, 100, 140, 170))]
     times = jnp.asarray(batch[0][0])
@@ -388,6 +389,15 @@ def test_eager_vmapped_fits_split_over_cores(monkeypatch):
     jitted = jit(jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0)))(times, keys)
     np.testing.assert_allclose(jitted.coefficients, fitted.coefficients, atol=1e-8)
     assert len(parts) == 2, parts
+    # `QUATJAX_FIT_THREADS` caps the threads: 1, none; and a bad value is named
+    monkeypatch.setenv("QUATJAX_FIT_THREADS", "1")
+    capped = jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))(times, keys)
+    np.testing.assert_allclose(capped.coefficients, fitted.coefficients, atol=1e-8)
+    assert len(parts) == 2, parts
+    for value in ("0", "two"):
+        monkeypatch.setenv("QUATJAX_FIT_THREADS", value)
+        with pytest.raises(ValueError, match="`QUATJAX_FIT_THREADS` must be a positive"):
+            jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))(times, keys)
 
 
 def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):

@@ -1169,7 +1169,8 @@ def fit_minimal_acceleration(
     on CPU, batches of more than ~1024 segments in all run in chunks of about that
     many, which keeps the solver's work in the cache, and under one eager `jax.vmap`
     batches of at least ~2048 segments run in equal parts, one thread per core
-    (XLA's CPU code runs a fit on one core).
+    (XLA's CPU code runs a fit on one core; the environment variable
+    `QUATJAX_FIT_THREADS` caps the threads, 1 for none).
 
     An eager call (or one under eager `jax.vmap`s) runs one compiled program, cached
     by shapes, dtypes and options, and compiled with `compiler_options()` (on CPU:
@@ -1317,6 +1318,23 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+def _fit_threads() -> int:
+    """The most threads `_on_cores` uses: `QUATJAX_FIT_THREADS` where set (1: none),
+    else one per core."""
+    value = os.environ.get("QUATJAX_FIT_THREADS", "").strip()
+    if not value:
+        return _cores()
+    try:
+        threads = int(value)
+    except ValueError:
+        threads = 0
+    if threads < 1:
+        raise ValueError(
+            f"`QUATJAX_FIT_THREADS` must be a positive integer (1: no threads), got {value!r}."
+        )
+    return threads
+
+
 @functools.cache
 def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="quatjax-fit")
@@ -1332,7 +1350,8 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core.
 
     XLA's CPU code runs a fit on one core (a 10^4-key fit and 1000 vmapped fits of 20
-    keys took the same time under `taskset -c 0`), and two independent loops in one
+    keys took the same time under `taskset -c 0`; `QUATJAX_FIT_THREADS` caps the
+    threads, 1 for none), and two independent loops in one
     program do not run concurrently; two threads running one compiled program do. So
     under one eager `vmap` (whose batched values are concrete) each part runs `batched`
     (the fit under `eqx.filter_vmap`, one compiled program per part shape) in its own
@@ -1351,7 +1370,7 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
         trace, arrays = split
         size = arrays[0].shape[0]
         segments = size * max(1, arrays[1].shape[1] - 1)  # arrays[1]: the keys, (B, n, 4)
-        workers = min(_cores(), segments // CHUNK, size)
+        workers = min(_fit_threads(), segments // CHUNK, size)
     if workers < 2:
         return program(times, keys, mask, v0, v1, solver, max_steps, throw)
     from jax._src import core
