@@ -104,6 +104,18 @@ SCRIPT = textwrap.dedent(
         assert (8, members, True) in chunks, (name, chunks)
         chunks.clear()
         print("ok", name, err)
+
+    # an eager vmap of sharded key sets: one sharded program, not parts on threads
+    # (`_minimal._on_cores`, which would replicate the outputs), even where the threads'
+    # rule would take it (CHUNK = 8: 32 segments, two cores)
+    qs._minimal._cores = lambda: 2
+    eager = jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(ts_))
+    sharded = eager(jax.device_put(times, shard), jax.device_put(keys, shard))
+    spec = sharded.sharding.spec
+    assert isinstance(sharded.sharding, NamedSharding) and spec == P("batch"), ("eager", spec)
+    err = float(jnp.max(jnp.abs(sharded - single)))
+    assert err < 1e-7, ("eager", err)
+    print("ok eager vmap", err)
     """
 )
 
@@ -118,5 +130,5 @@ def test_sharded_ops_and_fits_equal_single_device():
     )
     assert p.returncode == 0, p.stdout + p.stderr
     names = ("multiply", "rotate", "slerp", "to_rotvec", "from_matrix", "scipy", "fit")
-    for name in names + ("fit in chunks",):
+    for name in names + ("fit in chunks", "eager vmap"):
         assert f"ok {name}" in p.stdout, p.stdout

@@ -1386,7 +1386,9 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
 def _eager_batch(data: tuple):
     """`(trace, arrays)` where the fit runs under one eager `jax.vmap` on CPU: its trace
     and `data`'s values with the batch along axis 0 (unbatched ones broadcast); `None`
-    elsewhere (and where JAX's internals have moved)."""
+    elsewhere, for values on several devices (where threads would replicate the
+    outputs that the sharded program keeps sharded), and where JAX's internals have
+    moved."""
     if jax.default_backend() != "cpu":
         return None
     try:
@@ -1417,6 +1419,8 @@ def _eager_batch(data: tuple):
                 else jnp.moveaxis(x, axis, 0)
                 for x, axis in values
             ]
+        if any(len(a.sharding.device_set) > 1 for a in arrays):
+            return None  # a batch sharded over devices: the devices run it in parallel
         return trace, arrays
     except Exception:
         return None
