@@ -1347,32 +1347,31 @@ _SEEN_LOCK = threading.Lock()
 def _on_cores(program, batched, data: tuple, fixed: tuple):
     """`program(times, keys, mask, v0, v1, solver, max_steps, throw)` with `data = (times,
     keys, v0, v1)` and `fixed` the rest; under one eager `jax.vmap` on CPU with at least
-    `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core.
+    `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core
+    (`QUATJAX_FIT_THREADS` caps the threads, 1 for none).
 
     XLA's CPU code runs a fit on one core (a 10^4-key fit and 1000 vmapped fits of 20
-    keys took the same time under `taskset -c 0`; `QUATJAX_FIT_THREADS` caps the
-    threads, 1 for none), and two independent loops in one
+    keys took the same time under `taskset -c 0`), and two independent loops in one
     program do not run concurrently; two threads running one compiled program do. So
     under one eager `vmap` (whose batched values are concrete) each part runs `batched`
     (the fit under `eqx.filter_vmap`, one compiled program per part shape) in its own
     thread, and the results return to the `vmap` as its batched values. Inside a `jit`,
     nested `vmap`s or other transformations the fit stays one program. Each part
     decides its solver's Hessian evaluations for itself, so members agree with single
-    fits to the solver's tolerance either way. 1000 fits of 20 keys on 2 cores: 1.19-1.22
-    s against 1.84-1.88 s in one program. (`jax.custom_batching.custom_vmap`
+    fits to the solver's tolerance either way. 1000 fits of 20 keys on 2 cores:
+    1.19-1.22 s against 1.84-1.88 s in one program. (`jax.custom_batching.custom_vmap`
     cannot serve: it traces its function, which nests the program's `jit` and its
     compiler options.)
     """
     times, keys, v0, v1 = data
     mask, solver, max_steps, throw = fixed
-    split = _eager_batch(data)
-    workers = 0
-    if split is not None:
-        trace, arrays = split
-        size = arrays[0].shape[0]
-        segments = size * max(1, arrays[1].shape[1] - 1)  # arrays[1]: the keys, (B, n, 4)
-        workers = min(_fit_threads(), segments // CHUNK, size)
-    if workers < 2:
+    trace, arrays, workers = _eager_trace(), None, 0
+    if trace is not None and jnp.ndim(keys) == 2:  # keys: one member's, (n, 4)
+        size = trace.axis_data.size
+        workers = min(_fit_threads(), size * max(1, jnp.shape(keys)[0] - 1) // CHUNK, size)
+        if workers >= 2:  # the batch's values only where it is split
+            arrays = _batched_values(trace, data)
+    if arrays is None:
         return program(times, keys, mask, v0, v1, solver, max_steps, throw)
     from jax._src import core
     from jax._src.interpreters import batching
@@ -1383,12 +1382,9 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     return eqx.combine(dynamic, static)
 
 
-def _eager_batch(data: tuple):
-    """`(trace, arrays)` where the fit runs under one eager `jax.vmap` on CPU: its trace
-    and `data`'s values with the batch along axis 0 (unbatched ones broadcast); `None`
-    elsewhere, for values on several devices (where threads would replicate the
-    outputs that the sharded program keeps sharded), and where JAX's internals have
-    moved."""
+def _eager_trace():
+    """The trace of one eager `jax.vmap` around the fit on CPU (a batch trace whose
+    parent is the eager one); `None` elsewhere, and where JAX's internals have moved."""
     if jax.default_backend() != "cpu":
         return None
     try:
@@ -1400,9 +1396,20 @@ def _eager_batch(data: tuple):
             return None
         if not isinstance(trace.parent_trace, core.EvalTrace):
             return None
-        if trace.axis_data.spmd_name is not None:
-            return None
-        size = trace.axis_data.size
+        return trace if trace.axis_data.spmd_name is None else None
+    except Exception:
+        return None
+
+
+def _batched_values(trace, data: tuple):
+    """`data`'s values under the eager `vmap` of `trace`, with the batch along axis 0
+    (unbatched ones broadcast); `None` for values on several devices (where threads
+    would replicate the outputs that the sharded program keeps sharded), for tracers of
+    other transformations, and where JAX's internals have moved."""
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
         values = []
         for x in data:
             axis = None
@@ -1411,17 +1418,17 @@ def _eager_batch(data: tuple):
                 axis = axis if isinstance(axis, int) else None  # an unbatched tracer
             if isinstance(x, jax.core.Tracer):
                 return None
+            if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+                return None  # a batch sharded over devices: the devices run it in parallel
             values.append((x, axis))
+        size = trace.axis_data.size
         with core.set_current_trace(trace.parent_trace):  # concrete values, computed now
-            arrays = [
+            return [
                 jnp.broadcast_to(x, (size, *np.shape(x)))
                 if axis is None
                 else jnp.moveaxis(x, axis, 0)
                 for x, axis in values
             ]
-        if any(len(a.sharding.device_set) > 1 for a in arrays):
-            return None  # a batch sharded over devices: the devices run it in parallel
-        return trace, arrays
     except Exception:
         return None
 
