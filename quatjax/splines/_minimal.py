@@ -839,8 +839,7 @@ def _map_in_chunks(fn, xs, most: int, strided: bool = False):
         return fn(xs)
 
     def fill(a):
-        if k * size > s:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[-1:], (k * size - s, *a.shape[1:]))])
+        a = _repeat_last(a, k * size)
         if strided:
             return jnp.swapaxes(a.reshape(size, k, *a.shape[1:]), 0, 1)
         return a.reshape(k, size, *a.shape[1:])
@@ -851,6 +850,13 @@ def _map_in_chunks(fn, xs, most: int, strided: bool = False):
 
     out = jax.lax.map(fn, jax.tree_util.tree_map(fill, xs))
     return jax.tree_util.tree_map(unfill, out)
+
+
+def _repeat_last(a: Array, rows: int) -> Array:
+    """`a` `(r, ...)` filled to `rows` rows by repeats of its last row."""
+    if rows == a.shape[0]:
+        return a
+    return jnp.concatenate([a, jnp.broadcast_to(a[-1:], (rows - a.shape[0], *a.shape[1:]))])
 
 
 def _chunks(rows: int, most: int, devices: int = 1) -> tuple[int, int]:
@@ -1440,10 +1446,7 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     mask, solver, max_steps, throw = fixed
     total = arrays[0].shape[0]
     size = -(-total // workers)
-    pad = size * workers - total
-    if pad:
-        fill = [jnp.broadcast_to(a[-1:], (pad, *a.shape[1:])) for a in arrays]
-        arrays = [jnp.concatenate([a, f]) for a, f in zip(arrays, fill, strict=True)]
+    arrays = [_repeat_last(a, size * workers) for a in arrays]
 
     def one(i):
         t, k, v0, v1 = (a[i * size : (i + 1) * size] for a in arrays)
@@ -1454,8 +1457,7 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     # The first call of a part shape compiles: alone, so that the threads do not each
     # compile the same program.
     key = (
-        tuple((a.shape, a.dtype) for a in arrays),
-        workers,
+        tuple(((size, *a.shape[1:]), a.dtype) for a in arrays),  # one part's
         mask.tobytes(),
         solver,
         max_steps,
