@@ -159,15 +159,24 @@ def bench_fit(sizes, repeat: int):
         t0 = time.perf_counter()
         jax.jit(fit_stats).lower(tj, kj).compile()
         t_compile_default = time.perf_counter() - t0
+
+        # and the eager call, which from 513 keys runs in overlapping windows of the keys,
+        # one thread per core (its first call, compiling the windows' program, untimed)
+        def eager():
+            return jax.block_until_ready(qs.fit_minimal_acceleration(tj, kj).coefficients)
+
+        eager()
         medians, rounds = interleaved_times(
             {
                 "quatjax": lambda: jax.block_until_ready(compiled(tj, kj)),
+                "eager": eager,
                 "scipy": lambda: RotationSpline(times, rot),
             },
             repeat if n <= 1000 else 3,
         )
         t_fit, t_scipy = medians["quatjax"], medians["scipy"]
         ratios = [a / b for a, b in zip(rounds["quatjax"], rounds["scipy"], strict=True)]
+        eager_ratios = [a / b for a, b in zip(rounds["eager"], rounds["scipy"], strict=True)]
         _, steps, hessians = compiled(tj, kj)
         rows.append(
             {
@@ -177,6 +186,9 @@ def bench_fit(sizes, repeat: int):
                 "compile_default_s": t_compile_default,
                 "scipy_ms": t_scipy * 1e3,
                 "ratio": statistics.median(ratios),  # of the rounds' ratios
+                "eager_ms": medians["eager"] * 1e3,
+                "eager_ratio": statistics.median(eager_ratios),
+                "cores": cpu_cores(),
                 "steps": int(steps),
                 "hessians": int(hessians),
             }
@@ -437,19 +449,24 @@ def markdown(results) -> str:
         "alternating rounds of three calls per library, the last one timed: medians of 9 "
         "rounds, 3 at 10^4 keys, and the median of the rounds' ratios; compile: trace, "
         "lowering and XLA's compilation, with `quatjax.splines.compiler_options()` as an "
-        "eager call has them, and with XLA's defaults):\n"
+        'eager call has them, and with XLA\'s defaults; "quatjax fit" is the jitted fit, '
+        "one program on one core; the eager call, in the same rounds, runs fits of at "
+        f"least 513 keys in overlapping windows, one thread per core, here "
+        f"{results['fit'][-1].get('cores', '?')}):\n"
     )
     out.append(
         "| keys | quatjax fit (ms) | solver steps (Hessians) | compile (s) "
-        "| compile, XLA defaults (s) | SciPy (ms) | quatjax / SciPy |\n"
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+        "| compile, XLA defaults (s) | SciPy (ms) | quatjax / SciPy "
+        "| eager call (ms) | eager / SciPy |\n"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
     )
     for r in results["fit"]:
         default = r.get("compile_default_s")
+        eager = f"{r['eager_ms']:.1f} | {r['eager_ratio']:.1f}x" if "eager_ms" in r else "- | -"
         out.append(
             f"| {r['n']} | {r['quatjax_ms']:.1f} | {r['steps']} ({r['hessians']}) | "
             f"{r['compile_s']:.1f} | {'-' if default is None else f'{default:.1f}'} | "
-            f"{r['scipy_ms']:.2f} | {r['ratio']:.1f}x |"
+            f"{r['scipy_ms']:.2f} | {r['ratio']:.1f}x | {eager} |"
         )
     b = results["batch"]
     out.append(

@@ -400,6 +400,97 @@ def test_eager_vmapped_fits_split_over_cores(monkeypatch):
             jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))(times, keys)
 
 
+@pytest.mark.parametrize("n", [3 * 256 + 2, 1000, 10_000, 10_001])
+@pytest.mark.parametrize("parts", [2, 3, 7])
+def test_parts_of_one_long_fit_overlap_by_enough(n, parts):
+    """`_part_layout`: equal windows from key 0 to key `n - 1`, each glue key at least
+    `PART_OVERLAP` keys inside both windows it joins."""
+    size, starts, glues = m._part_layout(n, parts)
+    assert len(starts) == parts and len(glues) == parts - 1
+    assert starts[0] == 0 and starts[-1] + size == n
+    assert starts == sorted(starts) and glues == sorted(glues)
+    for j, g in enumerate(glues):
+        assert g - starts[j + 1] >= m.PART_OVERLAP
+        assert starts[j] + size - 1 - g >= m.PART_OVERLAP
+    assert size - 1 <= -(-(n - 1) // parts) + 2 * m.PART_OVERLAP + 1  # the overlap, no more
+
+
+def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
+    """An eager fit with at least `2 PART_SEGMENTS` segments runs in overlapping windows,
+    one thread each, glued (`_in_parts`): with `PART_SEGMENTS = 40` and three cores, 150
+    keys (random signs, both ends clamped) in three windows equal the fit in one program;
+    C2 at the glue keys; the first failed input check of any window is raised; an unsolved
+    window is reported; and where the windows disagree at a glue key (`PART_OVERLAP =
+    2`), the fit runs again in one program."""
+    calls = []
+    original = m._in_parts
+
+    def spy(program, data, fixed, parts):
+        calls.append(parts)
+        return original(program, data, fixed, parts)
+
+    monkeypatch.setattr(m, "PART_SEGMENTS", 40)
+    monkeypatch.setattr(m, "_cores", lambda: 3)
+    monkeypatch.delenv("QUATJAX_FIT_THREADS", raising=False)
+    monkeypatch.setattr(m, "_in_parts", spy)
+    n = 150
+    times, keys = walk(n, 120, seed=61)
+    signs = np.where(np.random.default_rng(2).random(n) < 0.5, -1.0, 1.0)
+    times, keys = jnp.asarray(times), jnp.asarray(keys * signs[:, None])
+    ends = {"start_velocity": jnp.array([0.3, -0.2, 0.5]), "end_velocity": jnp.array([0, 1.0, 0])}
+
+    def fit(threads, **kw):
+        monkeypatch.setenv("QUATJAX_FIT_THREADS", threads)
+        return qs.fit_minimal_acceleration(times, keys, **{**ends, **kw})
+
+    glued, one = fit("3"), fit("1")
+    assert calls == [3], calls
+    size, starts, glues = m._part_layout(n, 3)
+    assert glued.result == optx.RESULTS.successful
+    np.testing.assert_array_equal(glued.keys, one.keys)  # sign-continuous across windows
+    np.testing.assert_array_equal(glued.times, one.times)
+    for name in ("coefficients", "velocities", "accelerations"):
+        a, b = getattr(glued, name), getattr(one, name)
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, atol=1e-9 * float(jnp.abs(b).max()), err_msg=name)
+    assert int(glued.stats["num_steps"]) > 0 and glued.stats["max_steps"] == 256
+    np.testing.assert_allclose(qs.energy(glued), qs.energy(one), rtol=1e-12)
+    np.testing.assert_allclose(qj.distance(glued(times), keys), 0.0, atol=1e-12)
+    knots = times[np.asarray(glues)]
+    for f in (glued.angular_velocity, glued.angular_acceleration):
+        jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
+        assert jump < 1e-6 * float(jnp.abs(one.accelerations).max())
+    # the world-frame end velocities, met by the first and last windows
+    np.testing.assert_allclose(glued.angular_velocity(times[0]), ends["start_velocity"], atol=1e-10)
+    np.testing.assert_allclose(glued.angular_velocity(times[-1]), ends["end_velocity"], atol=1e-10)
+
+    # checks: a NaN key in the last window and repeated times in the first; the times'
+    # check comes first in `_INPUT_CHECKS`, as one program reports it
+    monkeypatch.setenv("QUATJAX_FIT_THREADS", "3")
+    bad_keys = keys.at[n - 5, 1].set(jnp.nan)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`keys` must be finite"):
+        qs.fit_minimal_acceleration(times, bad_keys)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
+        qs.fit_minimal_acceleration(times.at[3].set(times[2]), bad_keys)
+    # an unsolved window: the glued curve reports it (`throw=True` raises on that result)
+    short = qs.fit_minimal_acceleration(times, keys, max_steps=2, throw=False)
+    assert short.result != optx.RESULTS.successful and short.coefficients.shape == (n - 1, 8, 3)
+    # windows that overlap too little disagree at the glue keys: one program instead
+    agreed = []
+    glue = m._glued
+
+    def glue_spy(*args):
+        curve, agree = glue(*args)
+        agreed.append(agree)
+        return curve, agree
+
+    monkeypatch.setattr(m, "_glued", glue_spy)
+    monkeypatch.setattr(m, "PART_OVERLAP", 2)
+    again = fit("3")
+    assert agreed == [False] and calls[-1] == 3, (agreed, calls)
+    np.testing.assert_array_equal(again.coefficients, one.coefficients)
+
+
 def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
     """`_by_chunks` (used above 1024 segments): equal chunks, padding dropped."""
     times, keys = walk(N_KEYS, 90, seed=6)

@@ -1176,7 +1176,9 @@ def fit_minimal_acceleration(
     many, which keeps the solver's work in the cache, and under one eager `jax.vmap`
     batches of at least ~2048 segments run in equal parts, one thread per core
     (XLA's CPU code runs a fit on one core; the environment variable
-    `QUATJAX_FIT_THREADS` caps the threads, 1 for none).
+    `QUATJAX_FIT_THREADS` caps the threads, 1 for none). Likewise one eager fit of
+    at least 513 keys with the default solver runs in overlapping windows of the keys,
+    one thread per core, glued where the windows agree to rounding (`_in_parts`).
 
     An eager call (or one under eager `jax.vmap`s) runs one compiled program, cached
     by shapes, dtypes and options, and compiled with `compiler_options()` (on CPU:
@@ -1378,6 +1380,9 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
         if workers >= 2:  # the batch's values only where it is split
             arrays = _batched_values(trace, data)
     if arrays is None:
+        parts = _parts_of_one_fit(trace, data, solver)
+        if parts >= 2:
+            return _in_parts(program, data, fixed, parts)
         return program(times, keys, mask, v0, v1, solver, max_steps, throw)
     from jax._src import core
     from jax._src.interpreters import batching
@@ -1463,6 +1468,18 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
         max_steps,
         throw,
     )
+    outs = _run_in_threads(one, workers, key)
+    parts = [eqx.partition(o, eqx.is_array) for o in outs]
+    dynamic = jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate(xs)[:total], *(p[0] for p in parts)
+    )
+    return dynamic, parts[0][1]
+
+
+def _run_in_threads(one, count: int, key) -> list:
+    """`[one(i) for i in range(count)]`, one thread each. The first call of a program
+    (named by the hashable `key`) compiles: alone, so that the threads do not each
+    compile the same program."""
     try:
         hash(key)
     except TypeError:  # a solver with unhashable fields: its first part always alone
@@ -1470,12 +1487,157 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     with _SEEN_LOCK:
         outs = [one(0)] if key is None or key not in _SEEN else []
         _SEEN.add(key)
-    outs += list(_pool(workers).map(one, range(len(outs), workers)))
-    parts = [eqx.partition(o, eqx.is_array) for o in outs]
-    dynamic = jax.tree_util.tree_map(
-        lambda *xs: jnp.concatenate(xs)[:total], *(p[0] for p in parts)
+    return outs + list(_pool(count).map(one, range(len(outs), count)))
+
+
+PART_SEGMENTS = 256  # fewest segments of its own per part of one long fit (`_in_parts`)
+PART_OVERLAP = 32  # keys a part extends past each of its glue keys
+
+
+def _parts_of_one_fit(trace, data: tuple, solver) -> int:
+    """How many parts `_in_parts` splits an eager fit into (below 2: none):
+    `min(threads, segments // PART_SEGMENTS)` for one fit called eagerly on CPU (no
+    `vmap`: `trace` None and no traced input) with the default solver (whose
+    tolerance the glue check assumes), its inputs on one device."""
+    times, keys, v0, v1 = data
+    if trace is not None or solver is not None or jax.default_backend() != "cpu":
+        return 0
+    if jnp.ndim(keys) != 2 or jnp.ndim(times) != 1:
+        return 0  # the program's own errors name the shapes
+    for x in data:
+        if isinstance(x, jax.core.Tracer):
+            return 0  # under a transformation (an eager vmap of other arguments)
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+            return 0
+    return min(_fit_threads(), (jnp.shape(keys)[0] - 1) // PART_SEGMENTS)
+
+
+def _part_layout(n: int, parts: int) -> tuple[int, list[int], list[int]]:
+    """`(size, starts, glues)`: `parts` windows of `size` keys, the window `j` keys
+    `starts[j]` to `starts[j] + size - 1`, the first at 0 and the last ending at key
+    `n - 1`, and `glues[j]` (`parts - 1` of them) the key where window `j + 1` takes
+    over from window `j`, at least `PART_OVERLAP` keys inside both windows."""
+    segments = n - 1
+    own = -(-(segments + (parts - 1) * (2 * PART_OVERLAP + 1)) // parts)  # segments per window
+    size = own + 1
+    starts = [round(j * (n - size) / (parts - 1)) for j in range(parts)]
+    glues = [(starts[j + 1] + starts[j] + own) // 2 for j in range(parts - 1)]
+    assert size <= n, (n, parts)  # `parts <= segments // PART_SEGMENTS`
+    return size, starts, glues
+
+
+def _in_parts(program, data: tuple, fixed: tuple, parts: int):
+    """`program` (the eager fit) on one long key sequence in `parts` overlapping
+    windows, one thread each, glued: `(curve, failed, index, unsolved)` as `program`
+    gives them.
+
+    The optimum's dependence on a distant end condition decays geometrically along the
+    keys, like a cubic spline's (by ~0.23-0.27 per key, measured on walks of 2000 keys
+    at 60-175 degrees and at intervals up to 10x apart: 1e-5 of max|omega'| 8 keys
+    from a window's end, 1e-10 at 16, 1e-15 at 24). So each window is fitted with
+    natural ends where it is cut (the true end conditions at the true ends), and the
+    curve takes each key and segment from the window whose cut is farther, at least
+    `PART_OVERLAP` keys away: glued curves equalled the fit in one program to 6e-16
+    (relative, 60 degrees) and within the one-program solve's own tolerance at 150-175
+    degrees (6e-9 to 6e-8, where the windows, smaller problems, took fewer steps:
+    17 and 33 against 27, 78 and 143 against 186). The two windows' body rates at
+    each glue key, which should agree, are checked (`_glued`); where they do not to the
+    solver's tolerance, the fit runs again in one program.
+
+    Measured on 2 cores against one program (`QUATJAX_FIT_THREADS=1`), alternating
+    runs, medians of 7, at a moment when this machine ran fits ~2x slower than usual:
+    walks at 60 degrees of 1000 keys 75 against 121 ms, of 10^4 keys 750 against 1095;
+    of 2000 keys at 150 degrees with clamped ends 751 against 1297; earlier, without
+    the glue, 600 keys 34 against 53 ms and 300 keys no gain (hence `PART_SEGMENTS`).
+    Glued and one-program fits agreed to 4e-11 in the coefficients (the 150-degree
+    walk; 1e-13 at 60 degrees) and equal keys (signs aligned across windows).
+    """
+    times, keys, v0, v1 = (np.asarray(a) for a in data)
+    mask, solver, max_steps, throw = fixed
+    n = keys.shape[0]
+    size, starts, glues = _part_layout(n, parts)
+    natural = np.zeros((size, BLOCK), bool)
+    natural[-1, 6:] = True  # no segment after the last key
+    natural[[0, -1], 3:6] = True  # cut ends: alpha = 0 pinned
+    rest = np.zeros_like(v0)
+
+    def one(j):
+        s, last = starts[j], j == parts - 1
+        window = natural.copy()
+        window[0] = mask[0] if j == 0 else window[0]
+        window[-1] = mask[-1] if last else window[-1]
+        a, b = (v0 if j == 0 else rest), (v1 if last else rest)
+        out = program(
+            times[s : s + size], keys[s : s + size], window, a, b, solver, max_steps, throw
+        )
+        return jax.block_until_ready(out)
+
+    outs = _run_in_threads(one, parts, ("parts", size, keys.dtype, max_steps, throw))
+    failed = [bool(o[1]) for o in outs]
+    unsolved = [bool(o[3]) for o in outs]
+    curve, agree = _glued([o[0] for o in outs], starts, glues, unsolved)
+    if not (agree or any(failed) or any(unsolved)):
+        return program(*data[:2], mask, *data[2:], solver, max_steps, throw)
+    # the first failed check in `_INPUT_CHECKS`' order, as one program reports it
+    index = min((int(o[2]) for o, f in zip(outs, failed, strict=True) if f), default=0)
+    return (
+        curve,
+        jnp.asarray(any(failed)),
+        jnp.asarray(index, jnp.int32),
+        jnp.asarray(any(unsolved)),
     )
-    return dynamic, parts[0][1]
+
+
+def _glued(curves: list, starts: list[int], glues: list[int], unsolved: list[bool]):
+    """The windows' curves (`_in_parts`) as one `MinimalAcceleration`, and whether
+    neighbouring windows agree at their glue keys: body velocity and acceleration equal
+    to the default solver's tolerance, relative to the curve's largest (`max|omega|`, and
+    `max|omega'|` times the mean interval). The curve's result is the first unsolved
+    window's, its `stats` the largest counts of any window."""
+    n = starts[-1] + curves[-1].keys.shape[0]
+    lo, hi = [0, *glues], [*glues, n]
+    keys = [np.asarray(c.keys) for c in curves]
+    for j in range(1, len(curves)):  # each window's keys are sign-continuous on their own
+        g = lo[j]
+        if np.dot(keys[j - 1][g - starts[j - 1]], keys[j][g - starts[j]]) < 0:
+            keys[j] = -keys[j]
+
+    def glue(parts, segments=False):
+        end = [h - (segments and j == len(curves) - 1) for j, h in enumerate(hi)]
+        return np.concatenate(
+            [p[a - s : b - s] for p, a, b, s in zip(parts, lo, end, starts, strict=True)]
+        )
+
+    field = {
+        name: [np.asarray(getattr(c, name)) for c in curves]
+        for name in ("times", "velocities", "accelerations", "coefficients")
+    }
+    times = glue(field["times"])
+    w, a = field["velocities"], field["accelerations"]
+    velocities, accelerations = glue(w), glue(a)
+    h = np.mean(np.diff(times))
+    scale = max(np.max(np.abs(velocities)), h * np.max(np.abs(accelerations)))
+    tol = default_solver(times.dtype).rtol * scale
+    agree = all(
+        np.max(np.abs(w[j][g - starts[j]] - w[j + 1][g - starts[j + 1]])) <= tol
+        and h * np.max(np.abs(a[j][g - starts[j]] - a[j + 1][g - starts[j + 1]])) <= tol
+        for j, g in enumerate(glues)
+    )
+    first = curves[unsolved.index(True) if any(unsolved) else 0]
+    stats = {
+        name: jnp.asarray(np.max([c.stats[name] for c in curves])) if eqx.is_array(v) else v
+        for name, v in first.stats.items()
+    }
+    curve = MinimalAcceleration(
+        jnp.asarray(times),
+        jnp.asarray(glue(keys)),
+        jnp.asarray(glue(field["coefficients"], segments=True)),
+        jnp.asarray(velocities),
+        jnp.asarray(accelerations),
+        first.result,
+        stats,
+    )
+    return curve, agree
 
 
 _INPUT_CHECKS = (
