@@ -1356,7 +1356,8 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     """`program(times, keys, mask, v0, v1, solver, max_steps, throw)` with `data = (times,
     keys, v0, v1)` and `fixed` the rest; under one eager `jax.vmap` on CPU with at least
     `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core
-    (`QUATJAX_FIT_THREADS` caps the threads, 1 for none).
+    (`QUATJAX_FIT_THREADS` caps the threads, 1 for none); one eager fit of at least
+    `2 PART_SEGMENTS` segments, in overlapping windows of its keys likewise (`_in_parts`).
 
     XLA's CPU code runs a fit on one core (a 10^4-key fit and 1000 vmapped fits of 20
     keys took the same time under `taskset -c 0`), and two independent loops in one
