@@ -491,6 +491,33 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     np.testing.assert_array_equal(again.coefficients, one.coefficients)
 
 
+def test_one_long_fit_in_parts_in_float32(monkeypatch):
+    """The windows of one eager float32 fit agree at their glue keys to the float32
+    solver's tolerance, and the glued curve equals the fit in one program to it."""
+    agreed = []
+    glue = m._glued
+
+    def glue_spy(*args):
+        curve, agree = glue(*args)
+        agreed.append(agree)
+        return curve, agree
+
+    monkeypatch.setattr(m, "PART_SEGMENTS", 40)
+    monkeypatch.setattr(m, "_cores", lambda: 2)
+    monkeypatch.setattr(m, "_glued", glue_spy)
+    times, keys = walk(120, 90, seed=62)
+    times, keys = jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32)
+    monkeypatch.setenv("QUATJAX_FIT_THREADS", "2")
+    glued = qs.fit_minimal_acceleration(times, keys)
+    monkeypatch.setenv("QUATJAX_FIT_THREADS", "1")
+    one = qs.fit_minimal_acceleration(times, keys)
+    assert agreed == [True] and glued.coefficients.dtype == jnp.float32
+    for name in ("coefficients", "velocities", "accelerations"):
+        a, b = getattr(glued, name), getattr(one, name)
+        np.testing.assert_allclose(a, b, atol=1e-4 * float(jnp.abs(b).max()), err_msg=name)
+    np.testing.assert_allclose(qj.distance(glued(times), keys), 0.0, atol=1e-5)
+
+
 def test_per_segment_work_in_chunks_equals_one_piece(monkeypatch):
     """`_by_chunks` (used above 1024 segments): equal chunks, padding dropped."""
     times, keys = walk(N_KEYS, 90, seed=6)
