@@ -1573,7 +1573,8 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
         )
         return jax.block_until_ready(out)
 
-    outs = _run_in_threads(one, parts, ("parts", size, keys.dtype, max_steps, throw))
+    key = ("parts", size, times.dtype, keys.dtype, v0.dtype, v1.dtype, max_steps, throw)
+    outs = _run_in_threads(one, parts, key)
     failed = [bool(o[1]) for o in outs]
     unsolved = [bool(o[3]) for o in outs]
     curve, agree = _glued([o[0] for o in outs], starts, glues, unsolved)
