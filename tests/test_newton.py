@@ -419,9 +419,9 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     """An eager fit with at least `2 PART_SEGMENTS` segments runs in overlapping windows,
     one thread each, glued (`_in_parts`): with `PART_SEGMENTS = 40` and three cores, 150
     keys (random signs, both ends clamped) in three windows equal the fit in one program;
-    C2 at the glue keys; the first failed input check of any window is raised; an unsolved
-    window is reported; and where the windows disagree at a glue key (`PART_OVERLAP =
-    2`), the fit runs again in one program."""
+    C2 at the glue keys; the first failed input check of any window is raised; shape errors
+    name the caller's shapes; an unsolved window is reported; and where the windows
+    disagree at a glue key (`PART_OVERLAP = 2`), the fit runs again in one program."""
     calls = []
     original = m._in_parts
 
@@ -472,6 +472,15 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
         qs.fit_minimal_acceleration(times, bad_keys)
     with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
         qs.fit_minimal_acceleration(times.at[3].set(times[2]), bad_keys)
+    # mismatched shapes: the one program's errors, with the caller's shapes (windows had
+    # named theirs, and fitted 145 keys to the first 145 of 150 times without a word)
+    for t, k, message in (
+        (times[:140], keys, "got 140 and 150"),
+        (times, keys[:145], "got 150 and 145"),
+        (times, keys[:, :3], r"got shape \(150, 3\)"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            qs.fit_minimal_acceleration(t, k)
     # an unsolved window: the glued curve reports it (`throw=True` raises on that result)
     short = qs.fit_minimal_acceleration(times, keys, max_steps=2, throw=False)
     assert short.result != optx.RESULTS.successful and short.coefficients.shape == (n - 1, 8, 3)

@@ -1503,14 +1503,17 @@ def _parts_of_one_fit(trace, data: tuple, solver) -> int:
     times, keys, v0, v1 = data
     if trace is not None or solver is not None or jax.default_backend() != "cpu":
         return 0
-    if jnp.ndim(keys) != 2 or jnp.ndim(times) != 1:
-        return 0  # the program's own errors name the shapes
+    n = jnp.shape(keys)[0] if jnp.ndim(keys) == 2 else 0
+    if jnp.shape(keys) != (n, 4) or jnp.shape(times) != (n,):
+        # the one program's errors name the shapes (windows would name theirs, or fit
+        # keys against the first times of a longer `times`)
+        return 0
     for x in data:
         if isinstance(x, jax.core.Tracer):
             return 0  # under a transformation (an eager vmap of other arguments)
         if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
             return 0
-    return min(_fit_threads(), (jnp.shape(keys)[0] - 1) // PART_SEGMENTS)
+    return min(_fit_threads(), (n - 1) // PART_SEGMENTS)
 
 
 def _part_layout(n: int, parts: int) -> tuple[int, list[int], list[int]]:
