@@ -1504,6 +1504,8 @@ def _parts_of_one_fit(trace, data: tuple, solver) -> int:
     if trace is not None or solver is not None or jax.default_backend() != "cpu":
         return 0
     n = jnp.shape(keys)[0] if jnp.ndim(keys) == 2 else 0
+    if (n - 1) // PART_SEGMENTS < 2:
+        return 0
     if jnp.shape(keys) != (n, 4) or jnp.shape(times) != (n,):
         # the one program's errors name the shapes (windows would name theirs, or fit
         # keys against the first times of a longer `times`)
