@@ -1201,16 +1201,22 @@ def fit_minimal_acceleration(
     v0 = _end_velocity(start_velocity, "start_velocity", dtype)
     v1 = _end_velocity(end_velocity, "end_velocity", dtype)
     n = keys.shape[0] if keys.ndim == 2 else 0
-    mask = np.zeros((max(n, 2), BLOCK), bool)
-    mask[-1, 6:] = True  # the last key has no segment after it: no bubbles
-    # natural end: alpha = 0 is pinned; clamped end: omega is
-    for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
-        mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
+    mask = _end_mask(max(n, 2), clamp)
     if _is_jaxopt(solver):
         solver = _ByFields(solver)
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
     alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
+
+
+def _end_mask(n: int, clamp: tuple[bool, bool] = (False, False)) -> np.ndarray:
+    """Which of the `(n, BLOCK)` unknowns are pinned: the last key's bubbles (it has no
+    segment after it), and at each end `alpha = 0` (natural) or `omega` (`clamp`)."""
+    mask = np.zeros((n, BLOCK), bool)
+    mask[-1, 6:] = True
+    for row, clamped in ((0, clamp[0]), (-1, clamp[1])):
+        mask[row, slice(0, 3) if clamped else slice(3, 6)] = True
+    return mask
 
 
 def _compiled_on_its_own() -> bool:
@@ -1504,7 +1510,8 @@ def _parts_of_one_fit(trace, data: tuple, solver) -> int:
     if trace is not None or solver is not None or jax.default_backend() != "cpu":
         return 0
     n = jnp.shape(keys)[0] if jnp.ndim(keys) == 2 else 0
-    if (n - 1) // PART_SEGMENTS < 2:
+    most = (n - 1) // PART_SEGMENTS
+    if most < 2:
         return 0
     if jnp.shape(keys) != (n, 4) or jnp.shape(times) != (n,):
         # the one program's errors name the shapes (windows would name theirs, or fit
@@ -1515,7 +1522,7 @@ def _parts_of_one_fit(trace, data: tuple, solver) -> int:
             return 0  # under a transformation (an eager vmap of other arguments)
         if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
             return 0
-    return min(_fit_threads(), (n - 1) // PART_SEGMENTS)
+    return min(_fit_threads(), most)
 
 
 def _part_layout(n: int, parts: int) -> tuple[int, list[int], list[int]]:
@@ -1562,14 +1569,11 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
     mask, solver, max_steps, throw = fixed
     n = keys.shape[0]
     size, starts, glues = _part_layout(n, parts)
-    natural = np.zeros((size, BLOCK), bool)
-    natural[-1, 6:] = True  # no segment after the last key
-    natural[[0, -1], 3:6] = True  # cut ends: alpha = 0 pinned
     rest = np.zeros_like(v0)
 
     def one(j):
         s, last = starts[j], j == parts - 1
-        window = natural.copy()
+        window = _end_mask(size)  # natural where cut; the true ends as the caller's
         window[0] = mask[0] if j == 0 else window[0]
         window[-1] = mask[-1] if last else window[-1]
         a, b = (v0 if j == 0 else rest), (v1 if last else rest)
