@@ -415,6 +415,20 @@ def test_parts_of_one_long_fit_overlap_by_enough(n, parts):
     assert size - 1 <= -(-(n - 1) // parts) + 2 * m.PART_OVERLAP + 1  # the overlap, no more
 
 
+def _spy_on_glue(monkeypatch) -> list:
+    """The glue checks' verdicts (`_glued`'s `agree`), in order, from now on."""
+    agreed = []
+    glue = m._glued
+
+    def spy(*args):
+        curve, agree = glue(*args)
+        agreed.append(agree)
+        return curve, agree
+
+    monkeypatch.setattr(m, "_glued", spy)
+    return agreed
+
+
 def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     """An eager fit with at least `2 PART_SEGMENTS` segments runs in overlapping windows,
     one thread each, glued (`_in_parts`): with `PART_SEGMENTS = 40` and three cores, 150
@@ -485,15 +499,7 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     short = qs.fit_minimal_acceleration(times, keys, max_steps=2, throw=False)
     assert short.result != optx.RESULTS.successful and short.coefficients.shape == (n - 1, 8, 3)
     # windows that overlap too little disagree at the glue keys: one program instead
-    agreed = []
-    glue = m._glued
-
-    def glue_spy(*args):
-        curve, agree = glue(*args)
-        agreed.append(agree)
-        return curve, agree
-
-    monkeypatch.setattr(m, "_glued", glue_spy)
+    agreed = _spy_on_glue(monkeypatch)
     monkeypatch.setattr(m, "PART_OVERLAP", 2)
     again = fit("3")
     assert agreed == [False] and calls[-1] == 3, (agreed, calls)
@@ -503,17 +509,9 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
 def test_one_long_fit_in_parts_in_float32(monkeypatch):
     """The windows of one eager float32 fit agree at their glue keys to the float32
     solver's tolerance, and the glued curve equals the fit in one program to it."""
-    agreed = []
-    glue = m._glued
-
-    def glue_spy(*args):
-        curve, agree = glue(*args)
-        agreed.append(agree)
-        return curve, agree
-
+    agreed = _spy_on_glue(monkeypatch)
     monkeypatch.setattr(m, "PART_SEGMENTS", 40)
     monkeypatch.setattr(m, "_cores", lambda: 2)
-    monkeypatch.setattr(m, "_glued", glue_spy)
     times, keys = walk(120, 90, seed=62)
     times, keys = jnp.asarray(times, jnp.float32), jnp.asarray(keys, jnp.float32)
     monkeypatch.setenv("QUATJAX_FIT_THREADS", "2")
