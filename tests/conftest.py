@@ -1,3 +1,4 @@
+import gc
 import os
 import shutil
 import tempfile
@@ -23,8 +24,15 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # CLI's main-job test run their subprocesses there (`helpers.xla_flags_as_shipped`),
 # and notebooks/conftest.py the Julia-set tutorial. Set here, at import, so that every
 # process of the run (workers, notebook kernels, the CLI's subprocesses) has them
-# before its XLA backend starts.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+# before its XLA backend starts. The third flag compiles each program's LLVM module in
+# one piece: both cores already run a worker each, and splitting the module for
+# parallel code generation (`llvm::SplitModule`, `CloneModule`: 12% of a compile's
+# samples) then costs more than it saves (the process time of one fit's compile 8%
+# less in alternating compiles in one process, of its gradient's ~5% less).
+TEST_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+    " --xla_cpu_parallel_codegen_split_count=1"
+)
 if os.environ.get("QUATJAX_TEST_XLA_DEFAULTS") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
     if TEST_XLA_FLAGS not in _flags:
@@ -33,6 +41,23 @@ if os.environ.get("QUATJAX_TEST_XLA_DEFAULTS") != "1":
 
 
 def pytest_configure(config):
+    _fewer_garbage_collections()
+    _one_cache_for_the_run(config)
+
+
+def _fewer_garbage_collections():
+    """Tracing makes many short-lived objects, and Python's collector kept scanning the
+    long-lived ones (imports, JAX's caches): 8% of a compile's samples. Everything alive
+    now is left out of collections for good (`gc.freeze`), and the youngest generation
+    is collected every 50000 allocations instead of 700 (test_gradients.py and
+    test_elementary.py 52-63 s against 62-66 s in alternating runs). The tests' own
+    processes only; quatjax itself leaves the collector alone."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 20, 100)
+
+
+def _one_cache_for_the_run(config):
     """One persistent compilation cache for the whole run, empty at its start.
 
     Set in the controlling process before the test workers start, so that the workers,
