@@ -26,9 +26,10 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # process of the run (workers, notebook kernels, the CLI's subprocesses) has them
 # before its XLA backend starts. The third flag compiles each program's LLVM module in
 # one piece: both cores already run a worker each, and splitting the module for
-# parallel code generation (`llvm::SplitModule`, `CloneModule`: 12% of a compile's
-# samples) then costs more than it saves (the process time of one fit's compile 8%
-# less in alternating compiles in one process, of its gradient's ~5% less).
+# parallel code generation (`llvm::SplitModule`: 18% of the samples of compiling a
+# gradient through the fit) then costs more than it saves (the process time of
+# compiling one fit 8% less, of its gradient 6% less, in alternating compiles of the
+# same lowered programs in one process).
 TEST_XLA_FLAGS = (
     "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
     " --xla_cpu_parallel_codegen_split_count=1"
@@ -47,11 +48,13 @@ def pytest_configure(config):
 
 def _fewer_garbage_collections():
     """Tracing makes many short-lived objects, and Python's collector kept scanning the
-    long-lived ones (imports, JAX's caches): 8% of a compile's samples. Everything alive
-    now is left out of collections for good (`gc.freeze`), and the youngest generation
-    is collected every 50000 allocations instead of 700 (test_gradients.py and
-    test_elementary.py 52-63 s against 62-66 s in alternating runs). The tests' own
-    processes only; quatjax itself leaves the collector alone."""
+    long-lived ones (imports, JAX's caches): 8% of the samples of a process that traced
+    and compiled a gradient through the fit. Everything alive now is left out of
+    collections for good (`gc.freeze`), and the youngest generation is collected every
+    50000 allocations instead of 700 (test_gradients.py and test_elementary.py in 52
+    and 63 s against 62 and 66 s, alternating runs). The tests' own processes only:
+    quatjax leaves the collector alone (paused while tracing, a first eager fit took
+    0.2 of 6.5 s less, all of it tracing: compiling is most of it)."""
     gc.collect()
     gc.freeze()
     gc.set_threshold(50_000, 20, 100)
