@@ -52,9 +52,10 @@ def _fewer_garbage_collections():
     and compiled a gradient through the fit. Everything alive now is left out of
     collections for good (`gc.freeze`), and the youngest generation is collected every
     50000 allocations instead of 700 (test_gradients.py and test_elementary.py in 52
-    and 63 s against 62 and 66 s, alternating runs). The tests' own processes only:
-    quatjax leaves the collector alone (paused while tracing, a first eager fit took
-    0.2 of 6.5 s less, all of it tracing: compiling is most of it)."""
+    and 63 s against 62 and 66 s, alternating runs). Only the run's pytest processes
+    (not the notebooks' kernels or the CLI's subprocesses); quatjax itself leaves the
+    collector alone: with it paused, a first eager fit took 0.2 s less of 6.5 (all in
+    tracing; XLA's compile was 5.6 s of it)."""
     gc.collect()
     gc.freeze()
     gc.set_threshold(50_000, 20, 100)

@@ -41,9 +41,7 @@ def test_coaxial_warm_start_is_the_optimum(clamped):
     # the start itself: slopes of the scalar spline through the angles at the keys
     keys = qs._curve.unflip(jnp.asarray(z_keys(Z_ANGLES)))
     n = len(Z_TIMES)
-    mask = np.zeros((n, m.BLOCK), bool)
-    mask[[0, -1], slice(0, 3) if clamped else slice(3, 6)] = True
-    mask[-1, 6:] = True
+    mask = m._end_mask(n, (clamped, clamped))
     fixed = np.zeros((n, m.BLOCK))
     if clamped:
         fixed[0, 0:3], fixed[-1, 0:3] = ends["start_velocity"], ends["end_velocity"]
@@ -110,9 +108,7 @@ def test_energy_is_stationary_under_perturbations():
     rng = np.random.default_rng(0)
     keys_u = np.asarray(c.keys)
     n = len(times)
-    mask = np.zeros((n, m.BLOCK), bool)
-    mask[-1, 6:] = True
-    mask[[0, -1], 3:6] = True
+    mask = m._end_mask(n)
     problem = m._Problem(
         jnp.asarray(times), jnp.asarray(keys_u), jnp.asarray(mask), jnp.zeros((n, m.BLOCK))
     )

@@ -200,9 +200,7 @@ def test_solver_units_condition_the_hessian_whatever_the_intervals():
     assert dt.max() / dt.min() > 1e3
     times = jnp.asarray(np.concatenate([[0.0], np.cumsum(dt)]))
     keys = qs._curve.unflip(jnp.asarray(walk(n, 5, seed=3)[1]))
-    mask = np.zeros((n, m.BLOCK), bool)
-    mask[-1, 6:] = True
-    mask[[0, -1], 3:6] = True
+    mask = m._end_mask(n)
     problem = m._Problem(times, keys, jnp.asarray(mask), jnp.zeros((n, m.BLOCK)))
     y = m._flat_start(problem) / problem.scale
     free = ~mask.reshape(-1)
@@ -258,9 +256,7 @@ def test_newton_recovers_from_a_bad_start():
     n = N_KEYS
     times, keys = walk(n, 150, seed=4)
     keys = jnp.asarray(qs._curve.unflip(jnp.asarray(keys)))
-    mask = np.zeros((n, m.BLOCK), bool)
-    mask[-1, 6:] = True
-    mask[[0, -1], 3:6] = True
+    mask = m._end_mask(n)
     problem = m._Problem(jnp.asarray(times), keys, jnp.asarray(mask), jnp.zeros((n, m.BLOCK)))
     x0 = jnp.asarray(np.random.default_rng(5).normal(size=(n, m.BLOCK)) * 5.0)
     x0 = problem.effective(x0)
