@@ -1,5 +1,6 @@
 """The minimal-acceleration fit: exact answers, optimality, C2, robustness, gradients."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +13,7 @@ from scipy.spatial.transform import RotationSpline
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
-from quatjax.splines._curve import AbstractCurve
+from quatjax.splines._curve import AbstractCurve, _energy_from_samples
 
 from .helpers import jit_with_options as jit
 from .test_splines import walk
@@ -163,6 +164,40 @@ def test_the_unit_of_time_does_not_matter():
         u = np.linspace(times[0], times[-1], 50)
         np.testing.assert_allclose(qj.distance(c(u * s), base(u)), 0.0, atol=1e-9)
         np.testing.assert_allclose(qs.energy(c) * s**3, qs.energy(base), rtol=1e-9)
+
+
+@pytest.mark.parametrize("step", [3, 150])
+def test_energy_on_segments_is_the_sampled_quadrature(step):
+    """`energy` of the fit evaluates each segment's `r(u)` at its own nodes; the base
+    class samples `angular_acceleration` there (segment search, gathers): the same
+    value, and the same derivatives in coefficients and times, reverse and forward
+    mode, both against central differences (steps in both branches of `_so3`)."""
+    times, keys = walk(7, step, seed=5)
+    c = qs.fit_minimal_acceleration(times, keys)
+
+    def at(coefficients, tm, how):
+        curve = eqx.tree_at(lambda c: (c.coefficients, c.times), c, (coefficients, tm))
+        return qs.energy(curve) if how == "segments" else _energy_from_samples(curve, 16)
+
+    args = (c.coefficients, jnp.asarray(times))
+    j = at(*args, "segments")
+    np.testing.assert_allclose(j, at(*args, "samples"), rtol=1e-13)
+    rng = np.random.default_rng(1)
+    d = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in args)
+
+    def along(s):
+        return at(*(a + s * e for a, e in zip(args, d, strict=True)), "segments")
+
+    h = 1e-4  # five points: truncation ~h^4 (4.5e-7 relative at 1e-3 for 3-degree steps)
+    central = (-along(2 * h) + 8 * along(h) - 8 * along(-h) + along(-2 * h)) / (12 * h)
+    for how in ("segments", "samples"):
+        grads = jax.grad(at, argnums=(0, 1))(*args, how)
+        reverse = sum(jnp.sum(g * e) for g, e in zip(grads, d, strict=True))
+        forward = jax.jvp(lambda a, b, how=how: at(a, b, how), args, d)[1]
+        np.testing.assert_allclose(reverse, forward, rtol=1e-12)
+        np.testing.assert_allclose(forward, central, rtol=1e-8)
+    with pytest.raises(ValueError, match="`order` must be a positive integer, got 0"):
+        qs.energy(c, 0)
 
 
 def test_bad_input():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import operator
 
 import equinox as eqx
 import jax
@@ -64,6 +65,12 @@ class AbstractCurve(eqx.Module):
     def __call__(self, t: ArrayLike) -> Float[Array, "... 4"]:
         """Orientation at times `t` (any shape) -> `t.shape + (4,)`."""
         return _orientation(self, jnp.asarray(t, dtype=self.times.dtype))
+
+    def _energy(self, order: int) -> Array:
+        """`energy` with `order` nodes per segment; by default from `angular_acceleration`
+        at the nodes, where a curve with per-segment closed forms may do without the
+        segment search."""
+        return _energy_from_samples(self, order)
 
     def _evaluate(self, t: Array) -> Array:
         i, u = self._locate(t)
@@ -207,6 +214,17 @@ def energy(curve: AbstractCurve, order: int = 16) -> Float[Array, ""]:
     velocity jumps) are not counted: within each segment slerp has `J = 0`.
     Barr et al.'s S^3 "tangential acceleration" energy is `J / 4`.
     """
+    try:
+        nodes = operator.index(order)
+    except TypeError:
+        nodes = 0
+    if nodes < 1:
+        raise ValueError(f"`order` must be a positive integer, got {order!r}.")
+    return curve._energy(nodes)
+
+
+def _energy_from_samples(curve: AbstractCurve, order: int) -> Array:
+    """`energy` from the curve's acceleration sampled at each segment's nodes."""
     times = curve.times
     x, w = gauss_legendre(order, times.dtype)
     h = jnp.diff(times)

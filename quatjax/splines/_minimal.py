@@ -1058,6 +1058,9 @@ class MinimalAcceleration(AbstractCurve):
         _check_frame(frame)
         return _rate(self, jnp.asarray(t, self.times.dtype), frame, 2)
 
+    def _energy(self, order: int) -> Array:
+        return _segment_energy(self, order)
+
     def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
         """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
 
@@ -1075,6 +1078,25 @@ def _rate(curve: MinimalAcceleration, t: Array, frame: str, order: int) -> Array
     q, omega, alpha = curve._body_rates(t)
     w = omega if order == 1 else alpha
     return rotate(q, w) if frame == "world" else w
+
+
+@eqx.filter_jit
+def _segment_energy(curve: MinimalAcceleration, order: int) -> Array:
+    """`energy`: the acceleration of each segment's `r(u)` at its own nodes.
+
+    The same quadrature as sampling `angular_acceleration` at `t_i + h_i u_g`, equal
+    to rounding, without the segment search and the gathers of each sample's
+    coefficients (whose derivatives are scatters). Measured (2-core CPU, float64): a
+    jitted gradient through the fit of a sample and `energy` (8 keys, with
+    `compiler_options()`) took 13.3-13.9 s to trace and compile against 14.6-15.8 s
+    (three alternating pairs of processes); an eager `energy` of 20 / 1000 keys 0.20 /
+    2.4 ms against 2.0 / 7.9 ms, its first call 0.43 / 0.51 s against 0.97 / 1.55 s.
+    """
+    x, w = gauss_legendre(order, curve.times.dtype)
+    h = jnp.diff(curve.times)[:, None]
+    r, dr, ddr = _poly(curve.coefficients[:, None], x[None, :])  # (n-1, order, 3)
+    alpha = body_rates(r, dr / h[..., None], ddr / (h * h)[..., None])[1]
+    return jnp.sum(h * w * jnp.sum(alpha * alpha, axis=-1))
 
 
 # Compiled: its derivative tower dispatched op by op took 5.9 s on 501 samples of
