@@ -40,6 +40,8 @@ _energy_grad = jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
 _energy_hessian = jit(
     jax.vmap(jax.hessian(_segment_energy_in_unknowns), (0, 0, None)), static_argnums=2
 )
+# the derivative of the closed-form gradient (checked against autodiff) along `dz`
+_gradient_jvp = jit(lambda z, dz: jax.jvp(lambda z: m._segment_gradient(z)[1], (z,), (dz,))[1])
 _residuals = jit(jax.vmap(m._one_segment))
 _jacobian = jit(m._segment_jacobian)
 N_KEYS = 12  # one key count for every fit here: one compilation
@@ -115,11 +117,15 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     x[:, 0:3] += np.asarray(2.0 * _key_tangents(jnp.asarray(times), keys))
     deltas = 2.0 * m._rel_log(keys[:-1], keys[1:])
     z = m._segment_inputs(jnp.asarray(x), deltas, jnp.diff(jnp.asarray(times)))
-    (res, grad), hess = _segment_gradient(z), _segment_hessian(z, m.QUAD_ORDER)
+    dtheta = jnp.asarray(rng.normal(size=(N_KEYS - 1, 4)))  # along (delta, h)
+    (res, grad), (hess, tangent) = _segment_gradient(z), _segment_hessian(z, m.QUAD_ORDER, dtheta)
     np.testing.assert_allclose(res, _residuals(z), rtol=1e-12, atol=1e-12)
     ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z, m.QUAD_ORDER)
     assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
     assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
+    # the implicit derivative's term along the other inputs (`_input_tangent`)
+    ref_t = _gradient_jvp(z, jnp.concatenate([jnp.zeros_like(z[:, :18]), dtheta], axis=-1))
+    assert float(jnp.max(jnp.abs(tangent - ref_t)) / jnp.max(jnp.abs(ref_t))) < 1e-12
     # the solver's Hessian, at fewer nodes (the same code as the one just checked): close
     hess8 = _segment_hessian(z, m.HESSIAN_ORDER)
     coarse = float(jnp.max(jnp.abs(hess8 - ref_h)) / jnp.max(jnp.abs(ref_h)))

@@ -611,9 +611,11 @@ def _basis_products(order: int) -> np.ndarray:
     return np.einsum("dgm,egn->gdemn", b, b)
 
 
-def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
+def _segment_hessian(z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None):
     """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
-    unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes.
+    unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes; with
+    `dtheta` `(S, 4)`, also the derivative of the gradient along the segment's other
+    inputs, `(delta, h)` (`_input_tangent`).
 
     With `y_g = (r, r', r'')` at node `g`, linear in the 6 Hermite data `D` of the
     unknowns (`y_g = P_g D`, `P_g = phi^(d)(u_g) h^-d x I_3`), and `D` linear in the
@@ -646,7 +648,8 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
     rdot1, rddot1 = _right_data(delta, w1, a1)
     dmat, dright, coef_c = _right_jacobian(delta, rdot1)
-    ps, y = _node_values(z, _basis_at_nodes(order), _hermite_data(z, rdot1, rddot1))
+    data = _hermite_data(z, rdot1, rddot1)
+    ps, y = _node_values(z, _basis_at_nodes(order), data)
     ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
@@ -654,7 +657,8 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     lam = sw2[..., None] * alpha  # dE / d alpha_g
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
-    curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9)
+    curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
+    tangent = None if dtheta is None else _input_tangent(z, dtheta, ps, data, curv, grad_y)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     products = jnp.asarray(_basis_products(order), z.dtype)
@@ -682,7 +686,50 @@ def _segment_hessian(z: Array, order: int = QUAD_ORDER) -> Array:
     lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
     w_c = _velocity_curvature(delta, lam_c, coef_c)
     h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
-    return hess.at[:, 12:15, 12:15].add(h_rho)
+    hess = hess.at[:, 12:15, 12:15].add(h_rho)
+    return hess if dtheta is None else (hess, tangent)
+
+
+def _input_tangent(z, dtheta, ps, data, curv, grad_y) -> Array:
+    """`d (dE / d unknowns)` `(S, 18)` along `dtheta = (d delta, d h)` `(S, 4)`, the
+    unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
+    differentiated: the node values `y_g = P_g D` move with the data `D` and with the
+    `h^-d` of `P_g`, the node gradients by the node curvatures `d2E / d y_g^2`, the
+    weights `s_g^2 = h w_g` by `dh / h`; the right key's data `rho = _right_data(delta,
+    omega_1, alpha_1)` and the transposed Jacobian of `rho` by forward mode in `delta`).
+    """
+    s_count, order = grad_y.shape[:2]
+    h = z[:, -1]
+    hh = h[:, None]
+    ddelta, dh = dtheta[:, 0:3], dtheta[:, 3]
+    dhh = dh[:, None]
+    delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
+    (rdot1, rddot1), (drdot1, drddot1) = jax.jvp(
+        lambda d: _right_data(d, w1, a1), (delta,), (ddelta,)
+    )
+    w0, a0 = z[:, 0:3], z[:, 3:6]
+    zero = jnp.zeros_like(w0)
+    ddata = [zero, dhh * w0, 2.0 * hh * dhh * a0, ddelta, dhh * rdot1 + hh * drdot1]
+    ddata += [2.0 * hh * dhh * rddot1 + hh * hh * drddot1, zero, zero]
+    ddata = jnp.stack(ddata, axis=1)  # (S, 8, 3)
+    # ps = phi^(d) h^-d: d ps = -d (dh / h) ps
+    rel = dh / h
+    dps = ps * (-jnp.arange(3, dtype=z.dtype)[None, :] * rel[:, None])[:, :, None, None]
+    dy = jnp.einsum("sdgm,sml->sgdl", dps, data) + jnp.einsum("sdgm,sml->sgdl", ps, ddata)
+    dgy = jnp.einsum("sgij,sgj->sgi", curv, dy.reshape(s_count, order, 9))
+    dgy = dgy.reshape(grad_y.shape) + rel[:, None, None, None] * grad_y
+    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    dgd = jnp.einsum("sdgm,sgdl->sml", dps, grad_y) + jnp.einsum("sdgm,sgdl->sml", ps, dgy)
+    mu = (hh * gd[:, 4], hh * hh * gd[:, 5])  # dE / d (rdot1, rddot1)
+    dmu = (dhh * gd[:, 4] + hh * dgd[:, 4], 2.0 * hh * dhh * gd[:, 5] + hh * hh * dgd[:, 5])
+
+    def right_vjp(d, m):  # (dE / d omega_1, dE / d alpha_1) = J_rho(d)^T m
+        return jax.vjp(lambda w, a: _right_data(d, w, a), w1, a1)[1](m)
+
+    dright = jax.jvp(right_vjp, (delta, mu), (ddelta, dmu))[1]
+    tangent = [dhh * gd[:, 1] + hh * dgd[:, 1], 2.0 * hh * dhh * gd[:, 2] + hh * hh * dgd[:, 2]]
+    tangent += [dgd[:, 6], dgd[:, 7], *dright]
+    return jnp.concatenate(tangent, axis=-1)
 
 
 @jax.custom_jvp
@@ -969,14 +1016,21 @@ def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) ->
     At the optimum `g(x, theta) = grad_x J = 0`, so `dx = -H^-1 (dg/dtheta) dtheta`.
     `H` (block tridiagonal) is assembled from the closed-form `(18, 18)` Hessians of
     the per-segment energies in their unknowns (`_segment_hessian`) and solved by
-    block Thomas; `(dg/dtheta) dtheta` is a jvp of the closed-form per-segment
-    gradients (`_segment_gradient`) in the segment inputs `z = (x_i, x_i+1[:6],
-    delta_i, h_i)`. Both came from `jax.hessian` of the segment energies `(22, 22)`
-    before; measured in alternating processes (2-core CPU), a jitted gradient through
-    the fit of 8 keys (with `compiler_options()`) compiled in 15.5-17.0 s against
-    18.8-19.5 s and ran in 2.2 against 4.7-6.3 ms (500 keys: 96 against 205 ms), an
-    eager `jax.grad` took 25.6-26.9 s against 28.1-33.3 s on its first call; the
-    gradients agree to 14 digits. Rejected: `optimistix.ImplicitAdjoint` on
+    block Thomas; `(dg/dtheta) dtheta`, in the segment inputs `z = (x_i, x_i+1[:6],
+    delta_i, h_i)`, is the Hessian on the pinned unknowns' part and, along `(delta_i,
+    h_i)`, the derivative of `_segment_gradient`'s steps (`_input_tangent`), which
+    shares the node curvatures of the Hessian. Both came from `jax.hessian` of the
+    segment energies `(22, 22)` before; measured in alternating processes (2-core
+    CPU), a jitted gradient through the fit of 8 keys (with `compiler_options()`)
+    compiled in 15.5-17.0 s against 18.8-19.5 s and ran in 2.2 against 4.7-6.3 ms (500
+    keys: 96 against 205 ms), an eager `jax.grad` took 25.6-26.9 s against 28.1-33.3 s
+    on its first call; the gradients agree to 14 digits. Then a jvp of
+    `_segment_gradient` along `dz` took the tangent: a gradient through the fit of a
+    sample and `energy` traced and compiled in 11.5-12.7 s with `_input_tangent`
+    against 12.6-14.9 s (three alternating pairs of processes each at 8 and 500 keys;
+    StableHLO 15.9k against 17.0k lines) and ran as fast (500 keys: 41-59 against
+    44-55 ms); the gradients agree to 7e-17 (relative to their largest). Rejected:
+    `optimistix.ImplicitAdjoint` on
     the whole residual function (probing Hessian-vector products of the complete
     problem), which gives the same numbers but took ~40 s to compile a gradient
     through the fit (measured: 8 keys, 2 CPU cores) against ~10 s here, and reverse
@@ -997,11 +1051,12 @@ def _implicit_jvp(primals, tangents):
     z = _segment_inputs(xe, deltas, h)
     dxe = jnp.where(mask, dfixed, 0.0)
     dz = _segment_inputs(dxe, ddeltas, dh)
-    # d(grad_u E_s) along dz at fixed free unknowns: a jvp of the closed-form gradient
-    dgz = jax.jvp(lambda z: _segment_gradient(z)[1], (z,), (dz,))[1]  # (n-1, 18)
+    # H (n-1, 18, 18) in the unknowns, and d(grad_u E_s) along the other inputs
+    hess, dgz = _segment_hessian(z, QUAD_ORDER, dz[:, 18:])
+    # ... and along the pinned unknowns (clamped ends), by the Hessian
+    dgz = dgz + jnp.einsum("sij,sj->si", hess, dz[:, :18])
     dg = free * _key_gradient(dgz, x.shape) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
-    hess = _segment_hessian(z, QUAD_ORDER)  # (n-1, 18, 18), in the unknowns
     dx = -block_thomas(*_key_hessian(hess, free, mask), dg)
     return x, dx
 
