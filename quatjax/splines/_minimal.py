@@ -611,7 +611,9 @@ def _basis_products(order: int) -> np.ndarray:
     return np.einsum("dgm,egn->gdemn", b, b)
 
 
-def _segment_hessian(z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None):
+def _segment_hessian(
+    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None
+) -> Array | tuple[Array, Array]:
     """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
     unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes; with
     `dtheta` `(S, 4)`, also the derivative of the gradient along the segment's other
@@ -1143,8 +1145,9 @@ def _segment_energy(curve: MinimalAcceleration, order: int) -> Array:
     to rounding, without the segment search and the gathers of each sample's
     coefficients (whose derivatives are scatters). Measured (2-core CPU, float64): a
     jitted gradient through the fit of a sample and `energy` (8 keys, with
-    `compiler_options()`) took 13.3-13.9 s to trace and compile against 14.6-15.8 s
-    (three alternating pairs of processes); an eager `energy` of 20 / 1000 keys 0.20 /
+    `compiler_options()`, the implicit derivative's mixed term then a jvp) took
+    13.3-13.9 s to trace and compile against 14.6-15.8 s (three alternating pairs of
+    processes); an eager `energy` of 20 / 1000 keys 0.20 /
     2.4 ms against 2.0 / 7.9 ms, its first call 0.43 / 0.51 s against 0.97 / 1.55 s.
     """
     x, w = gauss_legendre(order, curve.times.dtype)
