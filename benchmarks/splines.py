@@ -1,6 +1,8 @@
-"""Curves against SciPy's `RotationSpline`: sampling, fitting, batches, energy, motion capture.
+"""Curves against SciPy's `RotationSpline`: sampling, fitting, batches, gradients, energy,
+motion capture.
 
-Everything runs in one process on the same keys; times are medians of repeated runs,
+Everything runs in one process on the same keys, but for the parts that measure a new
+process (first fits, sharded batches, gradients); times are medians of repeated runs,
 compile times are reported apart. Writes the tables (Markdown) to stdout, JSON to
 `benchmarks/results/splines.json` and the README figure
 `docs/figures/acceleration.png`.
@@ -330,6 +332,52 @@ def bench_process(rounds: int = 3):
     return out
 
 
+# A new process's jitted gradient through the fit, or the fit alone: a sample and `energy`
+# of a fit with a clamped start, w.r.t. keys, times and the start velocity (as tutorial 07
+# and the implicit-derivative test take it), with `compiler_options()`; trace, lowering
+# and compilation timed apart from the runs.
+_GRADIENT = """
+import json, sys, time
+sys.path.insert(0, {here!r})
+import jax, jax.numpy as jnp
+from splines import median_time, qs, walk
+times, keys = (jnp.asarray(a) for a in walk({n}, 60, seed={n}))
+v0 = jnp.asarray([0.1, 0.2, -0.3])
+w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
+at = jnp.linspace(times[0], times[-1], 5)
+
+
+def fitted(k, t, v):
+    c = qs.fit_minimal_acceleration(t, k, start_velocity=v)
+    return jnp.sum(c(at) @ w) + 1e-3 * qs.energy(c)
+
+
+f = jax.grad(fitted, argnums=(0, 1, 2)) if {gradient} else fitted
+args = (keys, times, v0)
+t0 = time.perf_counter()
+compiled = jax.jit(f, compiler_options=qs.compiler_options()).lower(*args).compile()
+compile_s = time.perf_counter() - t0
+run_ms = 1e3 * median_time(lambda: jax.block_until_ready(compiled(*args)), {repeat})
+print(json.dumps({{"compile_s": compile_s, "run_ms": run_ms}}))
+"""
+
+
+def bench_gradient(sizes=(8, 100), repeat: int = 15):
+    """A jitted gradient through the fit against the fit alone, each in a new process."""
+    rows = []
+    for n in sizes:
+        row = {"n": n}
+        for name, gradient in (("gradient", True), ("fit", False)):
+            script = _GRADIENT.format(here=HERE, n=n, gradient=gradient, repeat=repeat)
+            out = subprocess.run(
+                [sys.executable, "-c", script], capture_output=True, text=True, check=True
+            )
+            timed = json.loads(out.stdout.strip().splitlines()[-1])
+            row.update({f"{name}_{key}": value for key, value in timed.items()})
+        rows.append(row)
+    return rows
+
+
 def bench_energy():
     rows = []
     for step in (10, 30, 60, 90, 150, 175):
@@ -502,6 +550,20 @@ def markdown(results) -> str:
             f"filled by an earlier process (the process filling it: {p['cache_filled_s']:.1f} s)."
             "\n"
         )
+    g = results.get("gradient")
+    if g:
+        out.append(
+            "Gradient through the fit (jitted, with `compiler_options()`; of a sample and "
+            "`energy` of a fit with a clamped start, w.r.t. keys, times and the start "
+            "velocity; each compiled in a new process): "
+            + "; ".join(
+                f"{r['n']} keys, trace and compile {r['gradient_compile_s']:.1f} s against "
+                f"{r['fit_compile_s']:.1f} s for the fit alone, run {r['gradient_run_ms']:.1f} "
+                f"against {r['fit_run_ms']:.1f} ms"
+                for r in g
+            )
+            + ".\n"
+        )
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
     names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]
     out.append("| step | " + " | ".join(names) + " |\n| ---: |" + " ---: |" * len(names))
@@ -526,7 +588,7 @@ def markdown(results) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="skip 10^4 keys, batch of 100")
-    parts = ["sampling", "fit", "batch", "process", "energy", "mocap"]
+    parts = ["sampling", "fit", "batch", "process", "gradient", "energy", "mocap"]
     parser.add_argument(
         "--only",
         choices=parts,
@@ -540,6 +602,7 @@ def main() -> None:
         "fit": lambda: bench_fit(sizes, repeat=9),
         "batch": lambda: bench_batch(100 if args.quick else 1000, 20),
         "process": bench_process,
+        "gradient": bench_gradient,
         "energy": bench_energy,
         "mocap": bench_mocap,
     }
