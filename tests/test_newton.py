@@ -257,6 +257,26 @@ def test_newton_stops_where_the_energy_reaches_its_rounding():
     assert float(jnp.max(qj.distance(c(jnp.asarray(times)), jnp.asarray(keys)))) < 1e-12
 
 
+def test_damping_after_a_rejection_follows_nielsen():
+    """120-degree steps beside intervals up to 100x longer: a well-predicted step
+    divided the damping by 100 and the nearly undamped step after it was rejected,
+    over and over, until the solve ran out of its 256 steps. With Nielsen's update
+    after a rejection it converges (62 steps), to the point that Newton at every step
+    reaches at a tighter tolerance."""
+    n = N_KEYS
+    keys = walk(n, 120, seed=1)[1]
+    dt = 10.0 ** np.random.default_rng(101).uniform(-2, 0, n - 1)
+    times = np.concatenate([[0.0], np.cumsum(dt)])
+    c = qs.fit_minimal_acceleration(times, keys)  # raises if the solve ran out of steps
+    assert int(c.stats["num_steps"]) < 256
+    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0)  # its Hessian: the fit's
+    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(
+        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
+    )
+
+
 def test_newton_recovers_from_a_bad_start():
     """A start far from the optimum (indefinite Hessian): the trust region still descends."""
     n = N_KEYS

@@ -87,6 +87,7 @@ class _State(eqx.Module):
     fresh: Bool[Array, ""]  # evaluate the Hessian at the next point
     num_hessians: Int[Array, ""]
     at_floor: Bool[Array, ""]  # the last step's Newton decrease was within f's rounding
+    cautious: Bool[Array, ""]  # a step was rejected since the damping was last undamped
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -127,7 +128,27 @@ class BlockNewton(optx.AbstractMinimiser):
       otherwise. The defaults (1e-4, 100, 10) took 134 steps over 15 walks of
       10-300 keys with 10-175 degree steps; (1e-3, 3.5, 4), the constants of
       `optimistix.ClassicalTrustRegion`, 176: with the exact Hessian a well
-      predicted step means the damping only slows convergence.
+      predicted step means the damping only slows convergence. After a rejected
+      step, and until an accepted one brings `lambda` back to `initial_damping`,
+      the damping follows Nielsen's rule instead, `lambda max(1/3, 1 - (2 rho -
+      1)^3)` with `rho` the ratio of actual to predicted change (Nielsen 1999,
+      "Damping parameter in Marquardt's method", IMM-REP-1999-05; Madsen, Nielsen
+      & Tingleff 2004, "Methods for non-linear least squares problems", eq. 3.13):
+      where the model fails along a nearly flat direction, dividing by `decrease`
+      after each good step had sent the next step far out, to be rejected, over and
+      over. Measured on the spline energy with intervals `10^U(-s, 0)` (against the
+      rule without it; steps in all, 256 at most): 1000 keys at 150 degrees, `s =
+      1.5`, 3 of 3 sets converged in 453-941 steps against 0 of 3 in 1000; 100 keys
+      (6 sets) at 120 degrees, `s = 1.5`, 402 steps against 782 (0 against 1 out of
+      steps), at 60 degrees, `s = 2`, 2 against 5 out of steps; 20 keys (20 sets) at
+      175 degrees, `s = 1`, 634 against 896 steps, at 150 and 90 degrees, `s = 1`
+      and `1.5`, 512 and 520 against 575 and 589, and out of steps at `s = 2`, 90
+      degrees, 3 against 15, at 150 degrees 18 against 20, at 60 degrees, `s = 2.5`,
+      15 against 19; at 30 degrees, `s = 2`, 477 against 415 (the one case that took
+      more); walks of 10-1000 keys at 10-175 degrees (even intervals) 166 against
+      188 steps, the same at 10-60 degrees, where no step is rejected, and 20 keys
+      at 120 degrees the same 125. Such large steps beside intervals 100x longer
+      remain out of reach (see the README's Status).
     - `rounding`: a step whose predicted and actual changes of `f` are both
       within `rounding * eps * |f|` is accepted. Near the optimum the actual
       change is rounding noise, as often up as down; the classical rule rejects
@@ -192,6 +213,7 @@ class BlockNewton(optx.AbstractMinimiser):
             fresh=jnp.array(True),
             num_hessians=jnp.array(0),
             at_floor=jnp.array(False),
+            cautious=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state: _State, tags):
@@ -211,7 +233,14 @@ class BlockNewton(optx.AbstractMinimiser):
         accept = accept & jnp.isfinite(f_eval)
         good = (actual < 0.99 * predicted) & descends & ~state.first_step
         damping = jnp.where(good, state.damping / self.decrease, state.damping)
+        # after a rejection: Nielsen's update (class docstring), for every accepted step
+        # (a tie that the model did not predict to descend counts as rho = 0, doubling
+        # the damping: keeping it there left 12 instead of 3 of 20 hard sets unsolved)
+        rho = jnp.where(descends, actual / jnp.where(descends, predicted, -1.0), 0.0)
+        nielsen = state.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        damping = jnp.where(state.cautious, nielsen, damping)
         damping = jnp.where(accept, damping, self.increase * state.damping)
+        cautious = ~accept | (state.cautious & (damping > self.initial_damping))
 
         def pick(new, old):
             return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
@@ -292,6 +321,7 @@ class BlockNewton(optx.AbstractMinimiser):
             fresh=fresh,
             num_hessians=state.num_hessians + refresh.astype(int),
             at_floor=floor_now,
+            cautious=cautious,
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
