@@ -13,7 +13,7 @@ from scipy.spatial.transform import RotationSpline
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
-from quatjax.splines._curve import AbstractCurve, _energy_from_samples
+from quatjax.splines._curve import AbstractCurve, gauss_legendre
 
 from .helpers import jit_with_options as jit
 from .test_splines import walk
@@ -166,18 +166,37 @@ def test_the_unit_of_time_does_not_matter():
         np.testing.assert_allclose(qs.energy(c) * s**3, qs.energy(base), rtol=1e-9)
 
 
+def _sampled_energy(curve, order=16):
+    """`energy` from `angular_acceleration` sampled at each segment's nodes (with the
+    segment search): what `energy` computes on the segments directly."""
+    x, w = gauss_legendre(order, curve.times.dtype)
+    h = jnp.diff(curve.times)
+    t = curve.times[:-1, None] + h[:, None] * x[None, :]
+    a = curve.angular_acceleration(t, frame="body")
+    return jnp.sum(h[:, None] * w[None, :] * jnp.sum(a * a, axis=-1))
+
+
+@pytest.mark.parametrize("name", ["squad", "catmull_rom", "bspline"])
+def test_energy_of_the_classic_curves_is_the_sampled_quadrature(name):
+    """Their `energy` differentiates each segment's closed form in `u` (piecewise slerp's
+    is zero: `test_splines`)."""
+    times, keys = walk(7, 120, seed=6)
+    c = getattr(qs, name)(times, keys)
+    np.testing.assert_allclose(qs.energy(c), _sampled_energy(c), rtol=1e-12)
+
+
 @pytest.mark.parametrize("step", [3, 150])
 def test_energy_on_segments_is_the_sampled_quadrature(step):
-    """`energy` of the fit evaluates each segment's `r(u)` at its own nodes; the base
-    class samples `angular_acceleration` there (segment search, gathers): the same
-    value, and the same derivatives in coefficients and times, reverse and forward
-    mode, both against central differences (steps in both branches of `_so3`)."""
+    """`energy` of the fit evaluates each segment's `r(u)` at its own nodes: the value of
+    the sampled quadrature, and the same derivatives in coefficients and times, reverse
+    and forward mode, both against central differences (steps in both branches of
+    `_so3`)."""
     times, keys = walk(7, step, seed=5)
     c = qs.fit_minimal_acceleration(times, keys)
 
     def at(coefficients, tm, how):
         curve = eqx.tree_at(lambda c: (c.coefficients, c.times), c, (coefficients, tm))
-        return qs.energy(curve) if how == "segments" else _energy_from_samples(curve, 16)
+        return qs.energy(curve) if how == "segments" else _sampled_energy(curve)
 
     args = (c.coefficients, jnp.asarray(times))
     j = at(*args, "segments")

@@ -16,10 +16,10 @@ from ._classic import Squad as Squad
 from ._classic import catmull_rom as catmull_rom
 from ._classic import piecewise_slerp as piecewise_slerp
 from ._classic import squad as squad
+from ._compile import compiler_options as compiler_options
 from ._curve import AbstractCurve as AbstractCurve
 from ._curve import energy as energy
 from ._minimal import MinimalAcceleration as MinimalAcceleration
-from ._minimal import compiler_options as compiler_options
 from ._minimal import default_solver as default_solver
 from ._minimal import fit_minimal_acceleration as fit_minimal_acceleration
 from ._newton import BlockNewton as BlockNewton

@@ -13,6 +13,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._algebra import _conj, _mul, _norm2
 from .._base import as_float
+from ._compile import compiled
 
 
 class AbstractCurve(eqx.Module):
@@ -58,7 +59,8 @@ class AbstractCurve(eqx.Module):
     # against 0.5-1.1 s compiled (minimal, squad, Catmull-Rom), velocity 4.6-5.8 s
     # against 0.7-3.0 s (slerp, squad, Catmull-Rom); later calls 100-300 ms against
     # 1-4 ms. The acceleration's second-order jvp stays eager: compiled, Catmull-Rom's
-    # took 8.6 s against 6.1 s (and `energy` 11.6 against 6.5 s). The price: eager
+    # took 8.6 s against 6.1 s (`energy`, on the segments with `compiler_options()`,
+    # is compiled: `_energy_on_segments`). The price: eager
     # calls share their compiled ops across curve types, so a fresh session sampling
     # all five types (orientation, velocity, acceleration) took 27.6 s against 20.8 s
     # eager; XLA's faster-compiling options (`compiler_options`) gained ~10% here.
@@ -67,10 +69,8 @@ class AbstractCurve(eqx.Module):
         return _orientation(self, jnp.asarray(t, dtype=self.times.dtype))
 
     def _energy(self, order: int) -> Array:
-        """`energy` with `order` nodes per segment; by default from `angular_acceleration`
-        at the nodes, where a curve with per-segment closed forms may do without the
-        segment search."""
-        return _energy_from_samples(self, order)
+        """`energy` with `order` nodes per segment (`_energy_on_segments`)."""
+        return _energy_on_segments(self, order)
 
     def _evaluate(self, t: Array) -> Array:
         i, u = self._locate(t)
@@ -223,11 +223,31 @@ def energy(curve: AbstractCurve, order: int = 16) -> Float[Array, ""]:
     return curve._energy(nodes)
 
 
-def _energy_from_samples(curve: AbstractCurve, order: int) -> Array:
-    """`energy` from the curve's acceleration sampled at each segment's nodes."""
+@compiled
+def _energy_on_segments(curve: AbstractCurve, order: int) -> Array:
+    """`energy`: each segment's `_segment(i, u)` at its own nodes, differentiated twice in
+    `u` (`d/dt = h^-1 d/du`), body frame: `alpha_b = 2 (q'* q' + q* q'')`.
+
+    The same quadrature as sampling `angular_acceleration` at `t_i + h_i u_g` (equal to
+    rounding), without the segment search, as one compiled program (with
+    `compiler_options()` when called eagerly). Measured in new processes (20 keys,
+    2-core CPU), first call / later calls: Catmull-Rom 3.1-4.4 s / 1.3-1.9 ms against
+    7.0 s / 429 ms for the eager second-order jvp of the samples, squad 1.2-1.5 s /
+    0.7-0.9 ms against 6.5 s / 337 ms, B-spline 1.3 s / 0.7 ms against 5.9 s / 296 ms,
+    piecewise slerp 0.3-0.4 s / 0.7 ms against 5.5 s / 200 ms; compiled at XLA's
+    defaults, Catmull-Rom took 7.6 s / 28 ms.
+    """
     times = curve.times
     x, w = gauss_legendre(order, times.dtype)
-    h = jnp.diff(times)
-    t = times[:-1, None] + h[:, None] * x[None, :]
-    a = curve.angular_acceleration(t, frame="body")
-    return jnp.sum(h[:, None] * w[None, :] * jnp.sum(a * a, axis=-1))
+    n = times.shape[0]
+    h = jnp.diff(times)[:, None]
+    i = jnp.broadcast_to(jnp.arange(n - 1)[:, None], (n - 1, order))
+    u = jnp.broadcast_to(x[None, :], (n - 1, order))
+    ones = jnp.ones_like(u)
+
+    def first(v):
+        return jax.jvp(lambda s: curve._segment(i, s), (v,), (ones,))
+
+    (q, dq), (_, ddq) = jax.jvp(first, (u,), (ones,))
+    a = 2.0 * (_mul(_conj(dq), dq) + _mul(_conj(q), ddq))[..., 1:] / (h * h)[..., None]
+    return jnp.sum(h * w * jnp.sum(a * a, axis=-1))

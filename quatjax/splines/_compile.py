@@ -1,0 +1,111 @@
+"""XLA options for programs that quatjax compiles on its own, and when it does.
+
+An eager fit (or energy) is compiled as one program at the top level, where compiler
+options apply; inside a caller's `jit`, `grad` or other transformation it is part of
+the caller's program, whose options are the caller's (JAX refuses options on a nested
+`jit`).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import equinox as eqx
+import jax
+import numpy as np
+
+
+def _compiled_on_its_own() -> bool:
+    """Whether quatjax's program (the fit's, `energy`'s) is compiled on its own: called
+    eagerly, or under eager `jax.vmap`s only (whose batched program then runs at the
+    top level); not inside a `jit`, `grad` or other transformation (even with concrete
+    arguments, as from a closure), where it is part of the caller's program."""
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
+        trace = core.trace_ctx.trace
+        while isinstance(trace, batching.BatchTrace):
+            trace = trace.parent_trace
+        return isinstance(trace, core.EvalTrace)
+    except Exception:  # JAX's internals moved: the fit is then compiled as the caller's
+        return False
+
+
+# XLA options for the fit's program where it is compiled on its own (an eager call,
+# or one under eager `vmap`s; inside the caller's `jit` or `grad` it is part of the
+# caller's program, whose options are the caller's: JAX refuses them on a nested
+# `jit`). On XLA's CPU backend, its newer "fusion emitters" and LLVM's -O2 spend
+# most of the fit's compile time on ~400 small kernels. Measured on a 2-core machine
+# (trace and lowering ~1.5 s apart): 10 keys compiled in 8.7-8.9 s with the defaults,
+# 5.1-5.7 s without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 /
+# 3.5-3.8 / 3.2-3.6 s; 10^4 keys 6.5-7.4 / 4.8-6.8 / 3.9-5.5 s; the compiled fits
+# ran equally fast (median ratios 0.98-1.01 in alternating runs at 1000 and 10^4
+# keys, 1.006 for 1000 vmapped fits of 20 keys) and agreed to 1.5e-13. -O0
+# compiled in 2.2 s but ran 1.8x slower. A first eager call on 10 keys (trace,
+# compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an eager vmap over 6 of
+# them 16.4 s before, 10.3 s after.
+_COMPILER_OPTIONS = {
+    "cpu": {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
+}
+
+
+def _set_in_xla_flags(name: str) -> bool:
+    """Whether the user's `XLA_FLAGS` set the option `name` (`--name=value`, `--name`)."""
+    return any(
+        flag == f"--{name}" or flag.startswith(f"--{name}=")
+        for flag in os.environ.get("XLA_FLAGS", "").split()
+    )
+
+
+@functools.cache
+def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
+    # An option given in `XLA_FLAGS` is the user's choice and stays theirs: compiler
+    # options passed to `jax.jit` would override it for the fit's program.
+    options = {
+        name: value
+        for name, value in _COMPILER_OPTIONS.get(backend, {}).items()
+        if not _set_in_xla_flags(name)
+    }
+    if options:
+        try:  # probed once on a trivial program, on that backend
+            x = jax.device_put(np.float32(0), jax.devices(backend)[0])
+            jax.jit(lambda x: x + 1, compiler_options=options).lower(x).compile()
+        except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
+            return ()
+    return tuple(options.items())
+
+
+def compiler_options(backend: str | None = None) -> dict[str, Any]:
+    """XLA compiler options that compile the fit faster on `backend` (default: JAX's).
+
+    An eager `fit_minimal_acceleration` call uses them; inside your own `jax.jit`
+    the fit is part of your program, compiled with your options, so pass these:
+    `jax.jit(f, compiler_options=quatjax.splines.compiler_options())`. On CPU they
+    turn off XLA's fusion emitters and compile at LLVM -O1: the fit compiles in
+    ~40% less time and runs as fast. Options that `XLA_FLAGS` sets (read at the
+    first call) are left to it. Empty where no option is known to help, or where
+    this JAX or XLA does not take them.
+    """
+    return dict(_accepted_options(backend or jax.default_backend()))
+
+
+def compiled(fn):
+    """`fn` as one compiled program (`equinox.filter_jit`): with `compiler_options()`
+    where it is compiled on its own (eagerly, or under eager `jax.vmap`s), inlined
+    into the caller's program otherwise (`jit`, `grad`, ...)."""
+    plain = eqx.filter_jit(fn)
+
+    @functools.cache
+    def alone(backend: str):
+        options = compiler_options(backend)
+        return eqx.filter_jit(fn, compiler_options=options) if options else plain
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        program = alone(jax.default_backend()) if _compiled_on_its_own() else plain
+        return program(*args, **kwargs)
+
+    return call
