@@ -34,10 +34,10 @@ def _compiled_on_its_own() -> bool:
         return False
 
 
-# XLA options for the fit's program where it is compiled on its own (an eager call,
-# or one under eager `vmap`s; inside the caller's `jit` or `grad` it is part of the
-# caller's program, whose options are the caller's: JAX refuses them on a nested
-# `jit`). On XLA's CPU backend, its newer "fusion emitters" and LLVM's -O2 spend
+# XLA options for the fit's (and `energy`'s) program where it is compiled on its own
+# (an eager call, or one under eager `vmap`s; inside the caller's `jit` or `grad` it is
+# part of the caller's program, whose options are the caller's: JAX refuses them on a
+# nested `jit`). On XLA's CPU backend, its newer "fusion emitters" and LLVM's -O2 spend
 # most of the fit's compile time on ~400 small kernels. Measured on a 2-core machine
 # (trace and lowering ~1.5 s apart): 10 keys compiled in 8.7-8.9 s with the defaults,
 # 5.1-5.7 s without the fusion emitters and 4.3 s also at -O1; 1000 keys 5.6-6.4 /
