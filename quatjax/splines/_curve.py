@@ -235,7 +235,15 @@ def _energy_on_segments(curve: AbstractCurve, order: int) -> Array:
     7.0 s / 429 ms for the eager second-order jvp of the samples, squad 1.2-1.5 s /
     0.7-0.9 ms against 6.5 s / 337 ms, B-spline 1.3 s / 0.7 ms against 5.9 s / 296 ms,
     piecewise slerp 0.3-0.4 s / 0.7 ms against 5.5 s / 200 ms; compiled at XLA's
-    defaults, Catmull-Rom took 7.6 s / 28 ms.
+    defaults, Catmull-Rom took 7.6 s / 28 ms. Where the eager acceleration has run
+    first (sharing its compiled primitives with the eager energy), a new session
+    sampling the four curves' accelerations and then their energies took 18.6-20.3 s
+    against 18.2 s, and the energies again 4-7 ms against 1.2 s. (Compiling
+    `angular_acceleration` the same way, with the options: 2001 samples, first / later
+    calls, Catmull-Rom 6.5 s / 4.2 ms against 6.0 s / 282 ms, squad 2.0 s / 3.1 ms
+    against 6.0 s / 214 ms, B-spline 1.3 s / 0.9 ms against 5.7 s / 378 ms; but a new
+    session sampling all five curves' orientation, velocity and acceleration took
+    31-34 s against 26 s, each type compiling its own program: left eager.)
     """
     times = curve.times
     x, w = gauss_legendre(order, times.dtype)
