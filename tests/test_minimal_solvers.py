@@ -133,9 +133,9 @@ def test_gradients_by_implicit_differentiation_match_differences():
 
 
 def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
-    from quatjax.splines import _minimal
+    from quatjax.splines import _compile, _minimal
 
-    shipped = _minimal._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
+    shipped = _compile._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
     assert set(shipped) == {"xla_cpu_use_fusion_emitters", "xla_backend_optimization_level"}
     # what `XLA_FLAGS` sets is the user's (here the test run's flags: `conftest.py`)
     for flags, left in [
@@ -146,10 +146,10 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
         ("--xla_backend_optimization_level_x=0", shipped),  # another option's name
     ]:
         monkeypatch.setenv("XLA_FLAGS", flags)
-        _minimal._accepted_options.cache_clear()
+        _compile._accepted_options.cache_clear()
         assert qs.compiler_options() == left, flags
     monkeypatch.undo()
-    _minimal._accepted_options.cache_clear()
+    _compile._accepted_options.cache_clear()
     options = qs.compiler_options()
     run_flags = os.environ.get("XLA_FLAGS", "")
     assert options == {k: v for k, v in shipped.items() if f"--{k}" not in run_flags}
@@ -165,7 +165,7 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     seen = []
 
     def probe(x):
-        seen.append(_minimal._compiled_on_its_own())
+        seen.append(_compile._compiled_on_its_own())
         return x
 
     x = jnp.ones((2, 2))
@@ -178,14 +178,14 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     jax.vmap(jax.grad(lambda y: jnp.sum(probe(y))))(x)
     assert seen == [True, True, False, False, False, False, False]
     # an option this XLA does not take: probed once, then none are used
-    monkeypatch.setitem(_minimal._COMPILER_OPTIONS, "cpu", {"xla_no_such_option": True})
-    _minimal._accepted_options.cache_clear()
+    monkeypatch.setitem(_compile._COMPILER_OPTIONS, "cpu", {"xla_no_such_option": True})
+    _compile._accepted_options.cache_clear()
     _minimal._top_level_fit.cache_clear()
     try:
         assert qs.compiler_options() == {}
         assert _minimal._top_level_fit("cpu").compiler_options == {}
     finally:
-        _minimal._accepted_options.cache_clear()
+        _compile._accepted_options.cache_clear()
         _minimal._top_level_fit.cache_clear()
 
 

@@ -70,13 +70,7 @@ from .._expmap import _exp_pure
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
-from ._compile import (  # noqa: F401  (`_COMPILER_OPTIONS`, `_accepted_options`: tests)
-    _COMPILER_OPTIONS,
-    _accepted_options,
-    _compiled_on_its_own,
-    compiled,
-    compiler_options,
-)
+from ._compile import _compiled_on_its_own, compiled, compiler_options
 from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
 from ._newton import BlockNewton
 from ._so3 import (
@@ -667,7 +661,10 @@ def _segment_hessian(
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
-    tangent = None if dtheta is None else _input_tangent(z, dtheta, ps, data, curv, grad_y)
+    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    mu = jnp.concatenate([hh * gd[:, 4], hh * hh * gd[:, 5]], axis=-1)  # dE / d rho
+    if dtheta is not None:
+        tangent = _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     products = jnp.asarray(_basis_products(order), z.dtype)
@@ -685,8 +682,6 @@ def _segment_hessian(
         ],
         axis=-2,
     )
-    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
-    mu = jnp.concatenate([hh * gd[:, 4], hh * hh * gd[:, 5]], axis=-1)
     # mu . rho: rdot1 = D omega_1 with D = J_r(delta)^-1 is linear, and rddot1 =
     # D (alpha_1 - C(rdot1, rdot1)) with C quadratic in rdot1 (`_right_data`), so only
     # the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
@@ -699,13 +694,14 @@ def _segment_hessian(
     return hess if dtheta is None else (hess, tangent)
 
 
-def _input_tangent(z, dtheta, ps, data, curv, grad_y) -> Array:
+def _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu) -> Array:
     """`d (dE / d unknowns)` `(S, 18)` along `dtheta = (d delta, d h)` `(S, 4)`, the
     unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
     differentiated: the node values `y_g = P_g D` move with the data `D` and with the
     `h^-d` of `P_g`, the node gradients by the node curvatures `d2E / d y_g^2`, the
     weights `s_g^2 = h w_g` by `dh / h`; the right key's data `rho = _right_data(delta,
-    omega_1, alpha_1)` and the transposed Jacobian of `rho` by forward mode in `delta`).
+    omega_1, alpha_1)` and the transposed Jacobian of `rho` by forward mode in `delta`;
+    `gd = dE / d D` and `mu = dE / d rho` as the Hessian has them).
     """
     s_count, order = grad_y.shape[:2]
     h = z[:, -1]
@@ -727,15 +723,13 @@ def _input_tangent(z, dtheta, ps, data, curv, grad_y) -> Array:
     dy = jnp.einsum("sdgm,sml->sgdl", dps, data) + jnp.einsum("sdgm,sml->sgdl", ps, ddata)
     dgy = jnp.einsum("sgij,sgj->sgi", curv, dy.reshape(s_count, order, 9))
     dgy = dgy.reshape(grad_y.shape) + rel[:, None, None, None] * grad_y
-    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
     dgd = jnp.einsum("sdgm,sgdl->sml", dps, grad_y) + jnp.einsum("sdgm,sgdl->sml", ps, dgy)
-    mu = (hh * gd[:, 4], hh * hh * gd[:, 5])  # dE / d (rdot1, rddot1)
     dmu = (dhh * gd[:, 4] + hh * dgd[:, 4], 2.0 * hh * dhh * gd[:, 5] + hh * hh * dgd[:, 5])
 
     def right_vjp(d, m):  # (dE / d omega_1, dE / d alpha_1) = J_rho(d)^T m
         return jax.vjp(lambda w, a: _right_data(d, w, a), w1, a1)[1](m)
 
-    dright = jax.jvp(right_vjp, (delta, mu), (ddelta, dmu))[1]
+    dright = jax.jvp(right_vjp, (delta, (mu[:, 0:3], mu[:, 3:6])), (ddelta, dmu))[1]
     tangent = [dhh * gd[:, 1] + hh * dgd[:, 1], 2.0 * hh * dhh * gd[:, 2] + hh * hh * dgd[:, 2]]
     tangent += [dgd[:, 6], dgd[:, 7], *dright]
     return jnp.concatenate(tangent, axis=-1)
