@@ -504,7 +504,7 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     # check comes first in `_INPUT_CHECKS`, as one program reports it
     monkeypatch.setenv("QUATJAX_FIT_THREADS", "3")
     bad_keys = keys.at[n - 5, 1].set(jnp.nan)
-    with pytest.raises(eqx.EquinoxRuntimeError, match="`keys` must be finite"):
+    with pytest.raises(eqx.EquinoxRuntimeError, match=rf"`keys` must be finite.*keys\[{n - 5}\]"):
         qs.fit_minimal_acceleration(times, bad_keys)
     with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
         qs.fit_minimal_acceleration(times.at[3].set(times[2]), bad_keys)

@@ -1,5 +1,6 @@
 """Closed-form curves: interpolation, measured continuity, exact derivatives, robustness."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -211,6 +212,52 @@ def test_vmap_over_curves_and_grads(name):
     e[1] = h
     fd = (sample(keys[0], times[0] + e) - sample(keys[0], times[0] - e)) / (2 * h)
     np.testing.assert_allclose(gt[1], fd, atol=1e-6)
+
+
+# (times, (row, value) set in the keys, the message's regex), `{t}` / `{k}` the names
+BAD_VALUES = {
+    "repeated time": (
+        [0.0, 1.0, 1.0, 2.0],
+        None,
+        r"`{t}` must be finite and strictly increasing: {t}\[2\] = 1\.0 does not exceed "
+        r"{t}\[1\] = 1\.0\.\n",
+    ),
+    "first of two bad times": (
+        [0.0, 2.0, 1.0, np.nan],
+        None,
+        r"increasing: {t}\[2\] = 1\.0 does not exceed {t}\[1\] = 2\.0\.\n",
+    ),
+    "infinite time": ([0.0, 1.0, np.inf, 3.0], None, r"increasing: {t}\[2\] is inf\.\n"),
+    "NaN key": (
+        None,
+        (1, np.nan),
+        r"`{k}` must be finite \(no NaN\): {k}\[1\] = \[1\.0, nan, 0\.0, 0\.0\]\.\n",
+    ),
+    "zero key": (None, (3, 0.0), r"`{k}` must be non-zero quaternions: {k}\[3\] is zero\.\n"),
+}
+
+
+@pytest.mark.parametrize(
+    "name, dtype",
+    # the fit in float64 only: its two programs (eager, jitted) are most of this test's time
+    [(c, d) for c in sorted(CURVES) for d in (np.float32, np.float64)] + [("minimal", np.float64)],
+)
+@pytest.mark.parametrize("bad", sorted(BAD_VALUES))
+def test_bad_values_name_the_first_bad_entry(name, dtype, bad):
+    times, key, match = BAD_VALUES[bad]
+    f = CURVES.get(name, qs.fit_minimal_acceleration)
+    t, k = ("knots", "control") if name == "bspline" else ("times", "keys")
+    keys = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype), (4, 1))
+    if key is not None:
+        row, value = key
+        keys[row, 1 if value != 0 else slice(None)] = value
+    times = np.asarray(times if times is not None else np.arange(4.0), dtype)
+    match = match.format(t=t, k=k)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=match):
+        f(times, keys)
+    # inside a caller's `jit`, the plain message: the program cannot format values into it
+    with pytest.raises(Exception, match=match.split(":")[0] + r"\.\n"):
+        jax.jit(f)(times, keys)
 
 
 def test_energy_of_slerp_is_zero_and_of_others_positive():

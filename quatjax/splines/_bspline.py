@@ -8,9 +8,8 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .. import _soa
 from .._algebra import _conj, _mul
-from .._base import compiled
 from ._classic import _rel_log
-from ._curve import AbstractCurve, check_times_keys, unflip
+from ._curve import AbstractCurve, check_times_keys, curve_constructor, unflip
 
 
 def _basis(knots: Array, s: Array, t: Array) -> list[Array]:
@@ -86,7 +85,7 @@ def _cumulative_basis(knot_vector: Array, times: Array) -> Array:
     return values @ jnp.asarray(_FROM_VALUES.T, times.dtype)
 
 
-@compiled(checks=True)
+@curve_constructor
 def bspline(knots: ArrayLike, control: ArrayLike) -> BSpline:
     """Cumulative cubic B-spline on S^3 (Kim, Kim & Shin, SIGGRAPH 95), C2, approximating.
 

@@ -7,9 +7,8 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .. import _soa
 from .._algebra import _conj, _mul
-from .._base import compiled
 from .._expmap import _exp_pure, _log_unit_vec
-from ._curve import AbstractCurve, check_times_keys, unflip
+from ._curve import AbstractCurve, check_times_keys, curve_constructor, unflip
 
 
 def _rel_log(a: Array, b: Array) -> Array:
@@ -58,7 +57,7 @@ class PiecewiseSlerp(AbstractCurve):
         return _soa.join(_soa.advance(p, step, u))
 
 
-@compiled(checks=True)
+@curve_constructor
 def piecewise_slerp(times: ArrayLike, keys: ArrayLike) -> PiecewiseSlerp:
     """Piecewise slerp through `keys` `(n, 4)` at `times` `(n,)`: C0.
 
@@ -88,7 +87,7 @@ class Squad(AbstractCurve):
         return _soa.join(_soa.geodesic(outer, inner, 2.0 * u * (1.0 - u)))
 
 
-@compiled(checks=True)
+@curve_constructor
 def squad(times: ArrayLike, keys: ArrayLike) -> Squad:
     """Shoemake's squad (SIGGRAPH 85 course notes 1987) through `keys` at `times`:
 
@@ -139,7 +138,7 @@ class CatmullRom(AbstractCurve):
         return _soa.join(level[0])
 
 
-@compiled(checks=True)
+@curve_constructor
 def catmull_rom(times: ArrayLike, keys: ArrayLike) -> CatmullRom:
     """Catmull-Rom on the sphere (Shoemake's Bezier construction, SIGGRAPH 85).
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import abc
+import functools
+import inspect
 import operator
 
 import equinox as eqx
@@ -11,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from .. import _base
 from .._algebra import _conj, _mul, _norm2
 from .._base import as_float
 from ._compile import compiled
@@ -157,10 +160,21 @@ def _check_frame(frame: str) -> None:
         raise ValueError(f"`frame` must be 'world' or 'body', got {frame!r}.")
 
 
-def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"), check=None):
-    """Validate `(times, keys)`: shapes at trace time, strictly increasing times at run time.
+def input_checks(names: tuple[str, str] = ("times", "keys")) -> tuple[str, str, str]:
+    """The messages of `check_times_keys`' run-time checks, in the order it makes them."""
+    tn, kn = names
+    return (
+        f"`{tn}` must be finite and strictly increasing.",
+        f"`{kn}` must be finite (no NaN).",
+        f"`{kn}` must be non-zero quaternions.",
+    )
 
-    `check(x, pred, message)` makes the run-time check (default `equinox.error_if`).
+
+def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"), check=None):
+    """Validate `(times, keys)`: shapes at trace time; at run time, finite and strictly
+    increasing times and finite, non-zero keys (the messages of `input_checks`).
+
+    `check(x, pred, message)` makes the run-time checks (default `equinox.error_if`).
     """
     tn, kn = names
     keys = as_float(keys, kn)
@@ -178,12 +192,70 @@ def check_times_keys(times: ArrayLike, keys: ArrayLike, names=("times", "keys"),
         )
     if keys.shape[0] < 2:
         raise ValueError(f"A curve needs at least 2 keys, got {keys.shape[0]}.")
-    times = (check or eqx.error_if)(
-        times,
-        jnp.any(jnp.diff(times) <= 0) | jnp.any(~jnp.isfinite(times)),
-        f"`{tn}` must be finite and strictly increasing.",
-    )
+    check = check or eqx.error_if
+    messages = input_checks(names)
+    bad_times = jnp.any(jnp.diff(times) <= 0) | jnp.any(~jnp.isfinite(times))
+    times = check(times, bad_times, messages[0])
+    keys = check(keys, ~jnp.all(jnp.isfinite(keys)), messages[1])
+    keys = check(keys, jnp.any(_norm2(keys) == 0), messages[2])
     return times, keys
+
+
+def _entry(x) -> str:
+    """A value for a message: the shortest repr of its dtype (NumPy's `str`)."""
+    x = np.asarray(x)
+    return str(x[()]) if x.ndim == 0 else "[" + ", ".join(_entry(v) for v in x) + "]"
+
+
+def where_inputs_fail(check: int, times, keys, names=("times", "keys")) -> str:
+    """`input_checks(names)[check]` for concrete inputs that fail it, with the first
+    entry that does: e.g. "`times` must be finite and strictly increasing: times[2] =
+    1.0 does not exceed times[1] = 1.5." (host-side, after an eager call's check)."""
+    tn, kn = names
+    message = input_checks(names)[check]
+    if check == 0:
+        t = np.asarray(times)
+        bad = ~np.isfinite(t)
+        bad[1:] |= ~(t[1:] > t[:-1])
+        i = int(np.argmax(bad))
+        if not np.isfinite(t[i]):
+            return f"{message[:-1]}: {tn}[{i}] is {_entry(t[i])}."
+        return (
+            f"{message[:-1]}: {tn}[{i}] = {_entry(t[i])} does not exceed "
+            f"{tn}[{i - 1}] = {_entry(t[i - 1])}."
+        )
+    k = np.asarray(keys)
+    if check == 1:
+        i = int(np.argmax(~np.all(np.isfinite(k), axis=-1)))
+        return f"{message[:-1]}: {kn}[{i}] = {_entry(k[i])}."
+    i = int(np.argmax(np.all(k == 0, axis=-1)))
+    return f"{message[:-1]}: {kn}[{i}] is zero."
+
+
+def curve_constructor(fn):
+    """A curve constructor `fn(times, keys)` (its first two parameters, checked by
+    `check_times_keys`) as one compiled program (`compiled(checks=True)`), whose failed
+    run-time check, in an eager call, also names the first entry that fails it
+    (`where_inputs_fail`). Inside a caller's `jit` the check's message is the plain one
+    of `input_checks`: the program cannot format its values into the message."""
+    program = _base.compiled(checks=True)(fn)
+    names = tuple(inspect.signature(fn).parameters)[:2]
+    messages = input_checks(names)
+
+    @functools.wraps(fn)
+    def constructor(*args, **kwargs):
+        try:
+            return program(*args, **kwargs)
+        except eqx.EquinoxRuntimeError as err:
+            text = str(err)
+            check = next((i for i, m in enumerate(messages) if m in text), None)
+            values = (*args, *(kwargs[k] for k in names[len(args) :] if k in kwargs))
+            if check is None or len(values) < 2:
+                raise
+            detail = where_inputs_fail(check, values[0], values[1], names)
+            raise type(err)(text.replace(messages[check], detail)) from None
+
+    return constructor
 
 
 def unflip(keys: Array) -> Array:

@@ -63,7 +63,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from .._algebra import _mul, _norm2
+from .._algebra import _mul
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
@@ -71,7 +71,16 @@ from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
 from ._compile import _compiled_on_its_own, compiled, compiler_options
-from ._curve import AbstractCurve, _check_frame, check_times_keys, gauss_legendre, unflip
+from ._curve import (
+    AbstractCurve,
+    _check_frame,
+    _entry,
+    check_times_keys,
+    gauss_legendre,
+    input_checks,
+    unflip,
+    where_inputs_fail,
+)
 from ._newton import BlockNewton
 from ._so3 import (
     body_rates,
@@ -1321,7 +1330,10 @@ def _top_level_fit(backend: str):
         # `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
         # without, and 1.8-1.9 ms with the checks inside the program).
         if _maybe(failed):
-            curve = eqx.branched_error_if(curve, failed, index, _INPUT_CHECKS)
+            messages = _INPUT_CHECKS
+            if not isinstance(failed, jax.core.Tracer):  # concrete: name the entry
+                messages = _where_inputs_fail(int(index), times, keys, v0, v1)
+            curve = eqx.branched_error_if(curve, failed, index, messages)
         if throw and _maybe(unsolved):
             curve = _raise_unsolved(curve, unsolved, solver)
         return curve
@@ -1658,9 +1670,7 @@ def _glued(curves: list, starts: list[int], glues: list[int], unsolved: list[boo
 
 
 _INPUT_CHECKS = (
-    "`times` must be finite and strictly increasing.",  # `check_times_keys`
-    "`keys` must be finite (no NaN).",
-    "`keys` must be non-zero quaternions.",
+    *input_checks(),  # `check_times_keys`': times, then keys
     "`start_velocity` must be finite.",
     "`end_velocity` must be finite.",
 )
@@ -1699,6 +1709,18 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
 
 
+def _where_inputs_fail(check: int, times, keys, v0, v1) -> tuple[str, ...]:
+    """`_INPUT_CHECKS` with the failed one, `check`, naming the first entry that fails
+    it (`where_inputs_fail`; the velocity checks give the velocity)."""
+    messages = list(_INPUT_CHECKS)
+    if check < 3:
+        messages[check] = where_inputs_fail(check, times, keys)
+    else:
+        v = v1 if check == 4 else v0
+        messages[check] = f"{messages[check][:-1]}, got {_entry(v)}."
+    return tuple(messages)
+
+
 def _maybe(flag: Array) -> bool:
     """Whether `flag` may be set: true, or batched (an eager `vmap`'s tracer)."""
     return isinstance(flag, jax.core.Tracer) or bool(flag)
@@ -1707,8 +1729,6 @@ def _maybe(flag: Array) -> bool:
 def _checked_inputs(times, keys, v0, v1, check):
     """The run-time checks of the fit's inputs, by `check(x, pred, message)`."""
     times, keys = check_times_keys(times, keys, check=check)
-    keys = check(keys, ~jnp.all(jnp.isfinite(keys)), _INPUT_CHECKS[1])
-    keys = check(keys, jnp.any(_norm2(keys) == 0), _INPUT_CHECKS[2])
     v0 = check(v0, ~jnp.all(jnp.isfinite(v0)), _INPUT_CHECKS[3])
     v1 = check(v1, ~jnp.all(jnp.isfinite(v1)), _INPUT_CHECKS[4])
     return times, keys, v0, v1
