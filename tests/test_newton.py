@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from scipy.spatial.transform import Rotation
 
 import quatjax as qj
 from quatjax import splines as qs
@@ -270,6 +271,25 @@ def test_damping_after_a_rejection_follows_nielsen():
     c = qs.fit_minimal_acceleration(times, keys)  # raises if the solve ran out of steps
     assert int(c.stats["num_steps"]) < 256
     newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0)  # its Hessian: the fit's
+    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(
+        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
+    )
+
+
+def test_a_poorly_predicted_step_makes_the_damping_cautious():
+    """Random rotations (steps up to 180 degrees) at intervals up to 30x apart: after a
+    rejection the damping fell back below its initial value, and accepted steps along a
+    nearly flat valley, each predicted ~30x too well (rho ~ 0.03), kept it there: 104
+    steps. Counting such steps as cautious (Nielsen's update) takes 43, to the point that
+    Newton at every step reaches at a tighter tolerance."""
+    n, rng = N_KEYS, np.random.default_rng(7)
+    keys = Rotation.random(n, random_state=7).as_quat(scalar_first=True)
+    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(30), n - 1)))])
+    c = qs.fit_minimal_acceleration(times, keys)
+    assert int(c.stats["num_steps"]) < 60
+    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0)
     ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
     np.testing.assert_allclose(

@@ -87,7 +87,9 @@ class _State(eqx.Module):
     fresh: Bool[Array, ""]  # evaluate the Hessian at the next point
     num_hessians: Int[Array, ""]
     at_floor: Bool[Array, ""]  # the last step's Newton decrease was within f's rounding
-    cautious: Bool[Array, ""]  # a step was rejected since the damping was last undamped
+    # a step was rejected, or accepted though poorly predicted, since the damping was
+    # last undamped
+    cautious: Bool[Array, ""]
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -148,7 +150,16 @@ class BlockNewton(optx.AbstractMinimiser):
       more); walks of 10-1000 keys at 10-175 degrees (even intervals) 166 against
       188 steps, the same at 10-60 degrees, where no step is rejected, and 20 keys
       at 120 degrees the same 125. Such large steps beside intervals 100x longer
-      remain out of reach (see the README's Status).
+      remain out of reach (see the README's Status). An accepted step that the model
+      predicted poorly (`rho < 1/4`, a tie aside) starts that mode too: with the
+      damping kept for `0.01 < rho < 0.99`, a solve crept along a nearly flat valley,
+      each step predicted ~30x too well. Measured on random rotations (steps up to 180
+      degrees) at intervals `exp(U(0, ln s))`: 5, 20 and 100 keys at `s` = 1, 3, 10
+      and 30 (10 sets each), 2284 steps against 2498, the one set out of its 256 steps
+      (20 keys, `s = 30`; 978 to converge) converged in 48, one set took one more;
+      12 keys at `s` = 30 and 100 (40 sets each), 8338 against 8436, three sets
+      faster (104, 73, 102 steps down to 43, 60, 78) and none slower; the 12 walks and
+      the 1000 x 20 batch step for step the same (no such step).
     - `rounding`: a step whose predicted and actual changes of `f` are both
       within `rounding * eps * |f|` is accepted. Near the optimum the actual
       change is rounding noise, as often up as down; the classical rule rejects
@@ -240,7 +251,12 @@ class BlockNewton(optx.AbstractMinimiser):
         nielsen = state.damping * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         damping = jnp.where(state.cautious, nielsen, damping)
         damping = jnp.where(accept, damping, self.increase * state.damping)
-        cautious = ~accept | (state.cautious & (damping > self.initial_damping))
+        # Cautious from a rejected step, or from an accepted one that the model predicted
+        # poorly (rho < 1/4, where a trust region shrinks; not a tie, which is rounding):
+        # with the damping kept there (0.01 < rho < 0.99), a solve crept along a nearly
+        # flat valley at rho ~ 0.03 for 900 steps (class docstring).
+        poor = accept & ~state.first_step & ~tie & (rho < 0.25)
+        cautious = ~accept | poor | (state.cautious & (damping > self.initial_damping))
 
         def pick(new, old):
             return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
