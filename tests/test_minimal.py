@@ -242,8 +242,14 @@ def test_bad_input():
     times, keys = walk(6, 120, seed=8)
     c = qs.fit_minimal_acceleration(times, keys, max_steps=1, throw=False)
     assert c.result != optx.RESULTS.successful
-    with pytest.raises(Exception, match="maximum number of steps"):
+    # eagerly, with the fit's own account and what to try (inside a `jit`: optimistix's)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=1`\)"):
         qs.fit_minimal_acceleration(times, keys, max_steps=1)
+    # another result: optimistix's message, then the steps taken
+    other = eqx.tree_at(lambda curve: curve.result, c, optx.RESULTS.nonlinear_divergence)
+    message = m._unsolved_message(other, 256)
+    assert message.startswith(optx.RESULTS[optx.RESULTS.nonlinear_divergence])
+    assert f"stopped after {int(c.stats['num_steps'])} steps; `throw=False` returns" in message
 
 
 def test_ten_thousand_keys():

@@ -1335,7 +1335,10 @@ def _top_level_fit(backend: str):
                 messages = _where_inputs_fail(int(index), times, keys, v0, v1)
             curve = eqx.branched_error_if(curve, failed, index, messages)
         if throw and _maybe(unsolved):
-            curve = _raise_unsolved(curve, unsolved, solver)
+            if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
+                curve = _raise_unsolved(curve, unsolved, solver)
+            else:  # concrete: optimistix's message, with the solve's own account
+                curve = eqx.error_if(curve, unsolved, _unsolved_message(curve, max_steps))
         return curve
 
     fit.program, fit.compiler_options = program, options
@@ -1742,6 +1745,22 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     if throw:
         curve = _raise_unsolved(curve, curve.result != optx.RESULTS.successful, solver)
     return curve
+
+
+def _unsolved_message(curve: MinimalAcceleration, max_steps: int) -> str:
+    """What an eager fit that did not converge raises (`throw=True`): what stopped its
+    solve, and what to try."""
+    keep = "`throw=False` returns the curve as it is, with `curve.result` and `curve.stats`."
+    if bool(curve.result == optx.RESULTS.nonlinear_max_steps_reached):
+        return (
+            "The minimal-acceleration fit reached the maximum number of steps "
+            f"(`max_steps={max_steps}`) without converging. Large key steps beside much "
+            "shorter or longer intervals make its energy non-convex and the solve slow: "
+            f"a larger `max_steps` may converge, and {keep}"
+        )
+    steps = int(curve.stats.get("num_steps", max_steps))
+    stopped = f"The minimal-acceleration fit stopped after {steps} steps"
+    return f"{optx.RESULTS[curve.result]} {stopped}; {keep}"
 
 
 def _raise_unsolved(curve: MinimalAcceleration, unsolved: Array, solver) -> MinimalAcceleration:
