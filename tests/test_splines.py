@@ -256,8 +256,13 @@ def test_bad_values_name_the_first_bad_entry(name, dtype, bad):
     with pytest.raises(eqx.EquinoxRuntimeError, match=match):
         f(times, keys)
     # inside a caller's `jit`, the plain message: the program cannot format values into it
-    with pytest.raises(Exception, match=match.split(":")[0] + r"\.\n"):
+    plain = match.split(":")[0] + r"\.\n"
+    with pytest.raises(Exception, match=plain):
         jax.jit(f)(times, keys)
+    if bad == "repeated time":  # and under an eager `vmap`, a bad member among good ones
+        good = np.arange(4.0, dtype=dtype)
+        with pytest.raises(eqx.EquinoxRuntimeError, match=plain):
+            jax.vmap(f)(np.stack([good, times]), np.stack([keys, keys]))
 
 
 def test_energy_of_slerp_is_zero_and_of_others_positive():

@@ -236,8 +236,9 @@ def curve_constructor(fn):
     """A curve constructor `fn(times, keys)` (its first two parameters, checked by
     `check_times_keys`) as one compiled program (`compiled(checks=True)`), whose failed
     run-time check, in an eager call, also names the first entry that fails it
-    (`where_inputs_fail`). Inside a caller's `jit` the check's message is the plain one
-    of `input_checks`: the program cannot format its values into the message."""
+    (`where_inputs_fail`). Inside a caller's `jit` (and under `vmap`) the check's
+    message is the plain one of `input_checks`: the program cannot format its values
+    into the message."""
     program = _base.compiled(checks=True)(fn)
     names = tuple(inspect.signature(fn).parameters)[:2]
     messages = input_checks(names)
@@ -252,6 +253,8 @@ def curve_constructor(fn):
             values = (*args, *(kwargs[k] for k in names[len(args) :] if k in kwargs))
             if check is None or len(values) < 2:
                 raise
+            if any(isinstance(v, jax.core.Tracer) for v in values[:2]):
+                raise  # under an eager `vmap`: the plain message
             detail = where_inputs_fail(check, values[0], values[1], names)
             raise type(err)(text.replace(messages[check], detail)) from None
 
