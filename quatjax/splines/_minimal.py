@@ -1331,7 +1331,8 @@ def _top_level_fit(backend: str):
         # without, and 1.8-1.9 ms with the checks inside the program).
         if _maybe(failed):
             messages = _INPUT_CHECKS
-            if not isinstance(failed, jax.core.Tracer):  # concrete: name the entry
+            values = (failed, index, times, keys, v0, v1)
+            if not any(isinstance(x, jax.core.Tracer) for x in values):  # name the entry
                 messages = _where_inputs_fail(int(index), times, keys, v0, v1)
             curve = eqx.branched_error_if(curve, failed, index, messages)
         if throw and _maybe(unsolved):
