@@ -93,7 +93,8 @@ def test_vmap_and_filter_jit():
     # the eager vmap's checks are raised after its program: if any member's input is bad
     bad = times.copy()
     bad[2, 3] = bad[2, 2]
-    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite and strictly"):
+    match = r"`times` must be finite and strictly increasing: in member 2 of the vmapped batch"
+    with pytest.raises(eqx.EquinoxRuntimeError, match=rf"{match}, times\[3\] = "):
         jax.vmap(lambda tt, kk: qs.fit_minimal_acceleration(tt, kk)(t))(bad, keys)
 
 

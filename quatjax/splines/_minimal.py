@@ -1330,10 +1330,7 @@ def _top_level_fit(backend: str):
         # `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
         # without, and 1.8-1.9 ms with the checks inside the program).
         if _maybe(failed):
-            messages = _INPUT_CHECKS
-            values = (failed, index, times, keys, v0, v1)
-            if not any(isinstance(x, jax.core.Tracer) for x in values):  # name the entry
-                messages = _where_inputs_fail(int(index), times, keys, v0, v1)
+            messages = _failure_messages(failed, index, times, keys, v0, v1)
             curve = eqx.branched_error_if(curve, failed, index, messages)
         if throw and _maybe(unsolved):
             if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
@@ -1422,10 +1419,11 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     return eqx.combine(dynamic, static)
 
 
-def _eager_trace():
-    """The trace of one eager `jax.vmap` around the fit on CPU (a batch trace whose
-    parent is the eager one); `None` elsewhere, and where JAX's internals have moved."""
-    if jax.default_backend() != "cpu":
+def _eager_trace(cpu_only: bool = True):
+    """The trace of one eager `jax.vmap` around the fit (a batch trace whose parent is
+    the eager one), on CPU unless `cpu_only=False`; `None` elsewhere, and where JAX's
+    internals have moved."""
+    if cpu_only and jax.default_backend() != "cpu":
         return None
     try:
         from jax._src import core
@@ -1713,15 +1711,46 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
     return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
 
 
-def _where_inputs_fail(check: int, times, keys, v0, v1) -> tuple[str, ...]:
+def _failure_messages(failed, index, times, keys, v0, v1) -> tuple[str, ...]:
+    """`_INPUT_CHECKS`, the failed check naming the first entry that fails it wherever
+    the values can be read: in an eager call, and under one eager `jax.vmap` (then in
+    the first member that fails the check the batch reports, the largest `index` of
+    its members, as `equinox.branched_error_if` picks it)."""
+    values = (failed, index, times, keys, v0, v1)
+    if not any(isinstance(x, jax.core.Tracer) for x in values):
+        return _where_inputs_fail(int(index), times, keys, v0, v1)
+    trace = _eager_trace(cpu_only=False)
+    if trace is None or not isinstance(failed, jax.core.Tracer):
+        return _INPUT_CHECKS  # inside other transformations: the plain messages
+    # every eager vmapped fit comes here: read the flags alone (`_batched_values` of
+    # them added 0.4-1.4 ms to a 6.2-6.6 ms eager vmapped fit of 8 x 6 keys)
+    if not np.any(np.asarray(getattr(failed, "val", True))):
+        return _INPUT_CHECKS
+    flags = _batched_values(trace, values[:2])
+    batched = _batched_values(trace, values[2:])
+    if flags is None or batched is None:
+        return _INPUT_CHECKS
+    bad, checks = (np.asarray(v) for v in flags)
+    check = int(checks[bad].max())
+    member = int(np.flatnonzero(bad & (checks == check))[0])
+    member_values = (np.asarray(v[member]) for v in batched)
+    return _where_inputs_fail(check, *member_values, member=member)
+
+
+def _where_inputs_fail(check: int, times, keys, v0, v1, member=None) -> tuple[str, ...]:
     """`_INPUT_CHECKS` with the failed one, `check`, naming the first entry that fails
-    it (`where_inputs_fail`; the velocity checks give the velocity)."""
+    it (`where_inputs_fail`; the velocity checks give the velocity), and the batch's
+    `member` where given."""
     messages = list(_INPUT_CHECKS)
     if check < 3:
-        messages[check] = where_inputs_fail(check, times, keys)
+        message = where_inputs_fail(check, times, keys)
     else:
+        name = _INPUT_CHECKS[check].split("`")[1]
         v = v1 if check == 4 else v0
-        messages[check] = f"{messages[check][:-1]}, got {_entry(v)}."
+        message = f"{messages[check][:-1]}: {name} = {_entry(v)}."
+    if member is not None:
+        message = message.replace(": ", f": in member {member} of the vmapped batch, ", 1)
+    messages[check] = message
     return tuple(messages)
 
 
