@@ -214,44 +214,72 @@ def test_vmap_over_curves_and_grads(name):
     np.testing.assert_allclose(gt[1], fd, atol=1e-6)
 
 
-# (times, (row, value) set in the keys, the message's regex), `{t}` / `{k}` the names
+BOTH = (np.float32, np.float64)
+# (times, (row, value) set in the keys, the message's regex, dtypes where it fails), `{t}` /
+# `{k}` the names
 BAD_VALUES = {
     "repeated time": (
         [0.0, 1.0, 1.0, 2.0],
         None,
         r"`{t}` must be finite and strictly increasing: {t}\[2\] = 1\.0 does not exceed "
         r"{t}\[1\] = 1\.0\.\n",
+        BOTH,
     ),
     "first of two bad times": (
         [0.0, 2.0, 1.0, np.nan],
         None,
         r"increasing: {t}\[2\] = 1\.0 does not exceed {t}\[1\] = 2\.0\.\n",
+        BOTH,
     ),
-    "infinite time": ([0.0, 1.0, np.inf, 3.0], None, r"increasing: {t}\[2\] is inf\.\n"),
+    "infinite time": ([0.0, 1.0, np.inf, 3.0], None, r"increasing: {t}\[2\] is inf\.\n", BOTH),
     "NaN key": (
         None,
         (1, np.nan),
         r"`{k}` must be finite \(no NaN\): {k}\[1\] = \[1\.0, nan, 0\.0, 0\.0\]\.\n",
+        BOTH,
     ),
-    "zero key": (None, (3, 0.0), r"`{k}` must be non-zero quaternions: {k}\[3\] is zero\.\n"),
+    "zero key": (
+        None,
+        (3, 0.0),
+        r"`{k}` must be non-zero quaternions: {k}\[3\] = \[0\.0, 0\.0, 0\.0, 0\.0\] has "
+        r"zero norm\.\n",
+        BOTH,
+    ),
+    "key too small to square": (
+        None,
+        (2, 1e-30),
+        r"non-zero quaternions: {k}\[2\] = \[1e-30, 0\.0, 0\.0, 0\.0\] has zero norm\.\n",
+        (np.float32,),  # its square underflows in float32 only
+    ),
+    "times equal in the keys' dtype": (
+        [0.0, 1.0, 1.0 + 1e-9, 2.0],
+        None,
+        r"increasing: {t}\[2\] = 1\.0 does not exceed {t}\[1\] = 1\.0\.\n",
+        (np.float32,),  # float64 times, cast to the float32 keys' dtype
+    ),
 }
 
 
 @pytest.mark.parametrize(
-    "name, dtype",
+    "name, dtype, bad",
     # the fit in float64 only: its two programs (eager, jitted) are most of this test's time
-    [(c, d) for c in sorted(CURVES) for d in (np.float32, np.float64)] + [("minimal", np.float64)],
+    [
+        (c, d, bad)
+        for c in [*sorted(CURVES), "minimal"]
+        for d in ((np.float64,) if c == "minimal" else BOTH)
+        for bad in sorted(BAD_VALUES)
+        if d in BAD_VALUES[bad][3]
+    ],
 )
-@pytest.mark.parametrize("bad", sorted(BAD_VALUES))
 def test_bad_values_name_the_first_bad_entry(name, dtype, bad):
-    times, key, match = BAD_VALUES[bad]
+    times, key, match, _ = BAD_VALUES[bad]
     f = CURVES.get(name, qs.fit_minimal_acceleration)
     t, k = ("knots", "control") if name == "bspline" else ("times", "keys")
     keys = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype), (4, 1))
     if key is not None:
         row, value = key
-        keys[row, 1 if value != 0 else slice(None)] = value
-    times = np.asarray(times if times is not None else np.arange(4.0), dtype)
+        keys[row] = [value, 0.0, 0.0, 0.0] if value < 1e-20 else [1.0, value, 0.0, 0.0]
+    times = np.asarray(times if times is not None else np.arange(4.0))
     match = match.format(t=t, k=k)
     with pytest.raises(eqx.EquinoxRuntimeError, match=match):
         f(times, keys)

@@ -210,26 +210,28 @@ def _entry(x) -> str:
 def where_inputs_fail(check: int, times, keys, names=("times", "keys")) -> str:
     """`input_checks(names)[check]` for concrete inputs that fail it, with the first
     entry that does: e.g. "`times` must be finite and strictly increasing: times[2] =
-    1.0 does not exceed times[1] = 1.5." (host-side, after an eager call's check)."""
+    1.0 does not exceed times[1] = 1.5." (host-side, after an eager call's check, on
+    the values as the check saw them: times in the keys' dtype)."""
     tn, kn = names
     message = input_checks(names)[check]
+    k = np.asarray(as_float(keys, kn))
     if check == 0:
-        t = np.asarray(times)
+        t = np.asarray(as_float(times, tn)).astype(k.dtype)
         bad = ~np.isfinite(t)
         bad[1:] |= ~(t[1:] > t[:-1])
-        i = int(np.argmax(bad))
-        if not np.isfinite(t[i]):
-            return f"{message[:-1]}: {tn}[{i}] is {_entry(t[i])}."
-        return (
-            f"{message[:-1]}: {tn}[{i}] = {_entry(t[i])} does not exceed "
-            f"{tn}[{i - 1}] = {_entry(t[i - 1])}."
-        )
-    k = np.asarray(keys)
+    else:
+        bad = ~np.all(np.isfinite(k), axis=-1) if check == 1 else np.sum(k * k, axis=-1) == 0
+    if not bad.any():  # not these values (e.g. changed since the call): the plain message
+        return message
+    i = int(np.argmax(bad))
     if check == 1:
-        i = int(np.argmax(~np.all(np.isfinite(k), axis=-1)))
         return f"{message[:-1]}: {kn}[{i}] = {_entry(k[i])}."
-    i = int(np.argmax(np.all(k == 0, axis=-1)))
-    return f"{message[:-1]}: {kn}[{i}] is zero."
+    if check == 2:  # (its squared norm, as the check computes it, may underflow)
+        return f"{message[:-1]}: {kn}[{i}] = {_entry(k[i])} has zero norm."
+    if not np.isfinite(t[i]):
+        return f"{message[:-1]}: {tn}[{i}] is {_entry(t[i])}."
+    previous = f"{tn}[{i - 1}] = {_entry(t[i - 1])}"
+    return f"{message[:-1]}: {tn}[{i}] = {_entry(t[i])} does not exceed {previous}."
 
 
 def curve_constructor(fn):
