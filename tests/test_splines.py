@@ -287,12 +287,10 @@ def test_bad_values_name_the_first_bad_entry(name, dtype, bad):
     plain = match.split(":")[0] + r"\.\n"
     with pytest.raises(Exception, match=plain):
         jax.jit(f)(times, keys)
-    if bad == "repeated time":  # under an eager `vmap`, a bad member among good ones:
-        # the fit names the member and the entry, a constructor gives the plain message
+    if bad == "repeated time":  # under an eager `vmap`, a bad member among good ones
         good = np.arange(4.0, dtype=dtype)
-        if name == "minimal":
-            plain = r"increasing: in member 1 of the vmapped batch, times\[2\] = 1\.0 does"
-        with pytest.raises(eqx.EquinoxRuntimeError, match=plain):
+        member = rf"increasing: in member 1 of the vmapped batch, {t}\[2\] = 1\.0 does not"
+        with pytest.raises(eqx.EquinoxRuntimeError, match=member):
             jax.vmap(f)(np.stack([good, times]), np.stack([keys, keys]))
 
 

@@ -1,4 +1,6 @@
-"""XLA options for programs that quatjax compiles on its own, and when it does.
+"""XLA options for programs that quatjax compiles on its own, and when it does; and the
+values under one eager `jax.vmap` (`_eager_trace`, `_batched_values`), for the fit's
+threads and for messages that name a batch's member.
 
 An eager fit (or energy) is compiled as one program at the top level, where compiler
 options apply; inside a caller's `jit`, `grad` or other transformation it is part of
@@ -14,6 +16,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -109,3 +112,55 @@ def compiled(fn):
         return program(*args, **kwargs)
 
     return call
+
+
+def _eager_trace(cpu_only: bool = True):
+    """The trace of one eager `jax.vmap` around the fit (a batch trace whose parent is
+    the eager one), on CPU unless `cpu_only=False`; `None` elsewhere, and where JAX's
+    internals have moved."""
+    if cpu_only and jax.default_backend() != "cpu":
+        return None
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
+        trace = core.trace_ctx.trace
+        if not isinstance(trace, batching.BatchTrace):
+            return None
+        if not isinstance(trace.parent_trace, core.EvalTrace):
+            return None
+        return trace if trace.axis_data.spmd_name is None else None
+    except Exception:
+        return None
+
+
+def _batched_values(trace, data: tuple):
+    """`data`'s values under the eager `vmap` of `trace`, with the batch along axis 0
+    (unbatched ones broadcast); `None` for values on several devices (where threads
+    would replicate the outputs that the sharded program keeps sharded), for tracers of
+    other transformations, and where JAX's internals have moved."""
+    try:
+        from jax._src import core
+        from jax._src.interpreters import batching
+
+        values = []
+        for x in data:
+            axis = None
+            if isinstance(x, batching.BatchTracer) and x._trace is trace:
+                x, axis = x.val, x.batch_dim
+                axis = axis if isinstance(axis, int) else None  # an unbatched tracer
+            if isinstance(x, jax.core.Tracer):
+                return None
+            if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+                return None  # a batch sharded over devices: the devices run it in parallel
+            values.append((x, axis))
+        size = trace.axis_data.size
+        with core.set_current_trace(trace.parent_trace):  # concrete values, computed now
+            return [
+                jnp.broadcast_to(x, (size, *np.shape(x)))
+                if axis is None
+                else jnp.moveaxis(x, axis, 0)
+                for x, axis in values
+            ]
+    except Exception:
+        return None

@@ -16,7 +16,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from .. import _base
 from .._algebra import _conj, _mul, _norm2
 from .._base import as_float
-from ._compile import compiled
+from ._compile import _batched_values, _eager_trace, compiled
 
 
 class AbstractCurve(eqx.Module):
@@ -207,40 +207,71 @@ def _entry(x) -> str:
     return str(x[()]) if x.ndim == 0 else "[" + ", ".join(_entry(v) for v in x) + "]"
 
 
-def where_inputs_fail(check: int, times, keys, names=("times", "keys")) -> str:
-    """`input_checks(names)[check]` for concrete inputs that fail it, with the first
-    entry that does: e.g. "`times` must be finite and strictly increasing: times[2] =
-    1.0 does not exceed times[1] = 1.5." (host-side, after an eager call's check, on
-    the values as the check saw them: times in the keys' dtype)."""
-    tn, kn = names
-    message = input_checks(names)[check]
-    k = np.asarray(as_float(keys, kn))
+def _bad_entries(check: int, times, keys, names=("times", "keys")):
+    """`(bad, times, keys)`: which entries of concrete inputs fail `check_times_keys`'
+    check `check`, on the values as the check saw them (times in the keys' dtype, and
+    the keys' squared norm, which may underflow)."""
+    k = np.asarray(as_float(keys, names[1]))
+    t = np.asarray(as_float(times, names[0])).astype(k.dtype)
     if check == 0:
-        t = np.asarray(as_float(times, tn)).astype(k.dtype)
         bad = ~np.isfinite(t)
         bad[1:] |= ~(t[1:] > t[:-1])
     else:
         bad = ~np.all(np.isfinite(k), axis=-1) if check == 1 else np.sum(k * k, axis=-1) == 0
-    if not bad.any():  # not these values (e.g. changed since the call): the plain message
+    return bad, t, k
+
+
+def in_member(message: str, member: int | None) -> str:
+    """`message` ("...: detail.") with the vmapped batch's `member` named."""
+    if member is None:
+        return message
+    return message.replace(": ", f": in member {member} of the vmapped batch, ", 1)
+
+
+def where_inputs_fail(check: int, times, keys, names=("times", "keys"), member=None) -> str:
+    """`input_checks(names)[check]` for concrete inputs that fail it, with the first
+    entry that does: e.g. "`times` must be finite and strictly increasing: times[2] =
+    1.0 does not exceed times[1] = 1.5." (host-side, after an eager call's check), and
+    the batch's `member` where given; the plain message where no entry fails."""
+    tn, kn = names
+    message = input_checks(names)[check]
+    bad, t, k = _bad_entries(check, times, keys, names)
+    if not bad.any():  # not these values (e.g. changed since the call)
         return message
     i = int(np.argmax(bad))
     if check == 1:
-        return f"{message[:-1]}: {kn}[{i}] = {_entry(k[i])}."
-    if check == 2:  # (its squared norm, as the check computes it, may underflow)
-        return f"{message[:-1]}: {kn}[{i}] = {_entry(k[i])} has zero norm."
-    if not np.isfinite(t[i]):
-        return f"{message[:-1]}: {tn}[{i}] is {_entry(t[i])}."
-    previous = f"{tn}[{i - 1}] = {_entry(t[i - 1])}"
-    return f"{message[:-1]}: {tn}[{i}] = {_entry(t[i])} does not exceed {previous}."
+        detail = f"{kn}[{i}] = {_entry(k[i])}."
+    elif check == 2:
+        detail = f"{kn}[{i}] = {_entry(k[i])} has zero norm."
+    elif not np.isfinite(t[i]):
+        detail = f"{tn}[{i}] is {_entry(t[i])}."
+    else:
+        detail = f"{tn}[{i}] = {_entry(t[i])} does not exceed {tn}[{i - 1}] = {_entry(t[i - 1])}."
+    return in_member(f"{message[:-1]}: {detail}", member)
+
+
+def _failing_member(check: int, times, keys, names):
+    """Under one eager `jax.vmap`: `(member, times, keys)` of the first member whose
+    inputs fail `check` (the check the batch reports: equinox raises the largest check
+    index of its members); `None` where the values cannot be read."""
+    trace = _eager_trace(cpu_only=False)
+    values = None if trace is None else _batched_values(trace, (times, keys))
+    if values is None:
+        return None
+    t, k = (np.asarray(v) for v in values)
+    for member in range(t.shape[0]):
+        if _bad_entries(check, t[member], k[member], names)[0].any():
+            return member, t[member], k[member]
+    return None
 
 
 def curve_constructor(fn):
     """A curve constructor `fn(times, keys)` (its first two parameters, checked by
     `check_times_keys`) as one compiled program (`compiled(checks=True)`), whose failed
     run-time check, in an eager call, also names the first entry that fails it
-    (`where_inputs_fail`). Inside a caller's `jit` (and under `vmap`) the check's
-    message is the plain one of `input_checks`: the program cannot format its values
-    into the message."""
+    (`where_inputs_fail`), and under one eager `jax.vmap` the member. Inside a caller's
+    `jit` the check's message is the plain one of `input_checks`: the program cannot
+    format its values into the message."""
     program = _base.compiled(checks=True)(fn)
     names = tuple(inspect.signature(fn).parameters)[:2]
     messages = input_checks(names)
@@ -255,9 +286,13 @@ def curve_constructor(fn):
             values = (*args, *(kwargs[k] for k in names[len(args) :] if k in kwargs))
             if check is None or len(values) < 2:
                 raise
-            if any(isinstance(v, jax.core.Tracer) for v in values[:2]):
-                raise  # under an eager `vmap`: the plain message
-            detail = where_inputs_fail(check, values[0], values[1], names)
+            member, (times, keys) = None, values[:2]
+            if isinstance(times, jax.core.Tracer) or isinstance(keys, jax.core.Tracer):
+                found = _failing_member(check, times, keys, names)
+                if found is None:
+                    raise  # inside other transformations: the plain message
+                member, times, keys = found
+            detail = where_inputs_fail(check, times, keys, names, member)
             raise type(err)(text.replace(messages[check], detail)) from None
 
     return constructor

@@ -70,13 +70,20 @@ from .._expmap import _exp_pure
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
-from ._compile import _compiled_on_its_own, compiled, compiler_options
+from ._compile import (
+    _batched_values,
+    _compiled_on_its_own,
+    _eager_trace,
+    compiled,
+    compiler_options,
+)
 from ._curve import (
     AbstractCurve,
     _check_frame,
     _entry,
     check_times_keys,
     gauss_legendre,
+    in_member,
     input_checks,
     unflip,
     where_inputs_fail,
@@ -1419,58 +1426,6 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     return eqx.combine(dynamic, static)
 
 
-def _eager_trace(cpu_only: bool = True):
-    """The trace of one eager `jax.vmap` around the fit (a batch trace whose parent is
-    the eager one), on CPU unless `cpu_only=False`; `None` elsewhere, and where JAX's
-    internals have moved."""
-    if cpu_only and jax.default_backend() != "cpu":
-        return None
-    try:
-        from jax._src import core
-        from jax._src.interpreters import batching
-
-        trace = core.trace_ctx.trace
-        if not isinstance(trace, batching.BatchTrace):
-            return None
-        if not isinstance(trace.parent_trace, core.EvalTrace):
-            return None
-        return trace if trace.axis_data.spmd_name is None else None
-    except Exception:
-        return None
-
-
-def _batched_values(trace, data: tuple):
-    """`data`'s values under the eager `vmap` of `trace`, with the batch along axis 0
-    (unbatched ones broadcast); `None` for values on several devices (where threads
-    would replicate the outputs that the sharded program keeps sharded), for tracers of
-    other transformations, and where JAX's internals have moved."""
-    try:
-        from jax._src import core
-        from jax._src.interpreters import batching
-
-        values = []
-        for x in data:
-            axis = None
-            if isinstance(x, batching.BatchTracer) and x._trace is trace:
-                x, axis = x.val, x.batch_dim
-                axis = axis if isinstance(axis, int) else None  # an unbatched tracer
-            if isinstance(x, jax.core.Tracer):
-                return None
-            if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
-                return None  # a batch sharded over devices: the devices run it in parallel
-            values.append((x, axis))
-        size = trace.axis_data.size
-        with core.set_current_trace(trace.parent_trace):  # concrete values, computed now
-            return [
-                jnp.broadcast_to(x, (size, *np.shape(x)))
-                if axis is None
-                else jnp.moveaxis(x, axis, 0)
-                for x, axis in values
-            ]
-    except Exception:
-        return None
-
-
 def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     """`batched` on `workers` equal parts of `arrays` `(B, ...)`, each in its own thread:
     `(dynamic, static)`, the outputs' array leaves concatenated back in order and the
@@ -1743,14 +1698,11 @@ def _where_inputs_fail(check: int, times, keys, v0, v1, member=None) -> tuple[st
     `member` where given."""
     messages = list(_INPUT_CHECKS)
     if check < 3:
-        message = where_inputs_fail(check, times, keys)
+        messages[check] = where_inputs_fail(check, times, keys, member=member)
     else:
         name = _INPUT_CHECKS[check].split("`")[1]
         v = v1 if check == 4 else v0
-        message = f"{messages[check][:-1]}: {name} = {_entry(v)}."
-    if member is not None:
-        message = message.replace(": ", f": in member {member} of the vmapped batch, ", 1)
-    messages[check] = message
+        messages[check] = in_member(f"{messages[check][:-1]}: {name} = {_entry(v)}.", member)
     return tuple(messages)
 
 
