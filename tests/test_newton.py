@@ -297,6 +297,47 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
     )
 
 
+def test_careful_hessians_take_the_energys_nodes():
+    """Random rotations at intervals up to 100x apart: with the 8-node Hessian this set
+    runs out of its 256 steps (the model fails along segments that wind far). With
+    `careful=True` the Hessians after the first rejected or poorly predicted step take
+    the energy's 12 nodes, in two groups of 8 (equal to the 12-node Hessian to rounding),
+    and the solve converges (35 steps), to the point that Newton at every step reaches
+    at a tighter tolerance, and lower in J than where the default stopped."""
+    n, rng = N_KEYS, np.random.default_rng(1)
+    keys = Rotation.random(n, random_state=1).as_quat(scalar_first=True)
+    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(100), n - 1)))])
+    stuck = qs.fit_minimal_acceleration(times, keys, throw=False)
+    assert stuck.result != optx.RESULTS.successful
+    careful = qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)
+    c = qs.fit_minimal_acceleration(times, keys, solver=careful)  # raises if not solved
+    assert int(c.stats["num_steps"]) < 60
+    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0, careful=True)
+    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(
+        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
+    )
+    assert float(qs.energy(c)) < float(qs.energy(stuck))
+    # the grouped 12-node Hessian is the 12-node one
+    problem = m._Problem(
+        jnp.asarray(times), c.keys, jnp.asarray(m._end_mask(n)), jnp.zeros((n, m.BLOCK))
+    )
+    y = jnp.asarray(np.random.default_rng(2).normal(size=(n, m.BLOCK)))
+    z = problem.segment_inputs(y * problem.scale)
+
+    @jit
+    def hessians(y, problem):
+        weight, scale = m._free_weight(problem), problem.residual_scale**2
+        direct = m._key_hessian(scale * m._segment_hessian(z, m.QUAD_ORDER), weight, problem.mask)
+        grouped = [m._newton_hessian(y, problem, jnp.array(c)) for c in (True, False)]
+        return grouped, (direct, m._newton_hessian(y, problem))
+
+    (grouped, plain), want = hessians(y, problem)
+    for got, ref in [*zip(grouped, want[0], strict=True), *zip(plain, want[1], strict=True)]:
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+
+
 def test_newton_recovers_from_a_bad_start():
     """A start far from the optimum (indefinite Hessian): the trust region still descends."""
     n = N_KEYS

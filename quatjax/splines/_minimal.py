@@ -210,7 +210,11 @@ def _one_segment(z: Array, order: int = QUAD_ORDER) -> Array:
 def _basis_at_nodes(order: int = QUAD_ORDER) -> np.ndarray:
     """The segment basis and its first two u-derivatives at `order` Gauss-Legendre nodes,
     `(3, order, 6 + N_BUBBLES)`, for the chain rule of the derivatives."""
-    u = 0.5 * (np.polynomial.legendre.leggauss(order)[0] + 1.0)
+    return _basis_at(0.5 * (np.polynomial.legendre.leggauss(order)[0] + 1.0))
+
+
+def _basis_at(u: np.ndarray) -> np.ndarray:
+    """`_basis_at_nodes` at the nodes `u` `(g,)` of `[0, 1]`."""
     k = np.arange(DEGREE + 1)
     powers = [
         u[:, None] ** k,
@@ -624,12 +628,41 @@ _UNKNOWN_DATA = (1, 2, 6, 7, 4, 5)
 def _basis_products(order: int) -> np.ndarray:
     """`phi_m^(d)(u_g) phi_n^(e)(u_g)` `(order, 3, 3, 6, 6)` (`g, d, e, m, n`), over
     `_UNKNOWN_DATA`."""
-    b = _basis_at_nodes(order)[:, :, _UNKNOWN_DATA]  # (d, g, m)
+    return _products_of(_basis_at_nodes(order))
+
+
+def _products_of(basis: np.ndarray) -> np.ndarray:
+    b = basis[:, :, _UNKNOWN_DATA]  # (d, g, m)
     return np.einsum("dgm,egn->gdemn", b, b)
 
 
+@functools.cache
+def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The quadratures of the solver's Hessians as groups of `HESSIAN_ORDER` nodes,
+    `(weights, basis, products)` stacked over 3 groups: group 0 the `HESSIAN_ORDER`-node
+    Gauss-Legendre rule; groups 1 and 2 the `QUAD_ORDER`-node rule of the energy, its
+    first `HESSIAN_ORDER` nodes and the rest, filled with nodes of weight zero. One
+    compiled Hessian of `HESSIAN_ORDER` nodes then serves both (`_newton_hessian`)."""
+    g, q = HESSIAN_ORDER, QUAD_ORDER
+    x8, w8 = np.polynomial.legendre.leggauss(g)
+    x12, w12 = np.polynomial.legendre.leggauss(q)
+    u12, w12 = 0.5 * (x12 + 1.0), 0.5 * w12
+    pad = 2 * g - q
+    groups = [
+        (0.5 * (x8 + 1.0), 0.5 * w8),
+        (u12[:g], w12[:g]),
+        (np.concatenate([u12[g:], np.full(pad, 0.5)]), np.concatenate([w12[g:], np.zeros(pad)])),
+    ]
+    basis = [_basis_at(u) for u, _ in groups]
+    return (
+        np.stack([w for _, w in groups]),
+        np.stack(basis),
+        np.stack([_products_of(b) for b in basis]),
+    )
+
+
 def _segment_hessian(
-    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None
+    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None, rule=None
 ) -> Array | tuple[Array, Array]:
     """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
     unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes; with
@@ -660,7 +693,11 @@ def _segment_hessian(
     (12 walks of 10-1000 keys: 91 Newton steps against 82, the same 4 at 10-60
     degrees).
     """
-    _, weights = gauss_legendre(order, z.dtype)
+    if rule is None:
+        weights, basis = gauss_legendre(order, z.dtype)[1], _basis_at_nodes(order)
+        products = jnp.asarray(_basis_products(order), z.dtype)
+    else:  # `(weights, basis, products)` of `order` nodes as arrays (`_hessian_rules`)
+        weights, basis, products = rule
     s_count = z.shape[0]
     h = z[:, -1]
     hh = h[:, None]
@@ -668,7 +705,7 @@ def _segment_hessian(
     rdot1, rddot1 = _right_data(delta, w1, a1)
     dmat, dright, coef_c = _right_jacobian(delta, rdot1)
     data = _hermite_data(z, rdot1, rddot1)
-    ps, y = _node_values(z, _basis_at_nodes(order), data)
+    ps, y = _node_values(z, basis, data)
     ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
@@ -683,7 +720,6 @@ def _segment_hessian(
         tangent = _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
-    products = jnp.asarray(_basis_products(order), z.dtype)
     hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
     # to the unknowns
     t_left = jnp.repeat(jnp.stack([h, h * h, jnp.ones_like(h), jnp.ones_like(h)], -1), 3, -1)
@@ -969,13 +1005,29 @@ def _newton_gradient(y: Array, problem: _Problem):
     return f, _free_weight(problem) * _key_gradient(rs2 * gz, y.shape) + pin
 
 
-def _newton_hessian(y: Array, problem: _Problem) -> tuple[Array, Array, Array]:
+def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, Array, Array]:
     """The Hessian blocks `(diag, lower, upper)` of the scaled objective (`BlockNewton.hessian`).
 
-    Per segment at `HESSIAN_ORDER` nodes (`_segment_hessian`).
+    Per segment at `HESSIAN_ORDER` nodes (`_segment_hessian`); `careful` (traced), at the
+    energy's `QUAD_ORDER` nodes, in two groups of `HESSIAN_ORDER` (`_hessian_rules`), so
+    that one compiled Hessian serves both.
     """
     z = problem.segment_inputs(y * problem.scale)
-    hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
+    if careful is False:  # (not `BlockNewton(careful=True)`): no loop, constant nodes
+        hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
+    else:
+        tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
+        first = jnp.where(careful, 1, 0)
+
+        def at_groups(zc):
+            def group(i, acc):
+                rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
+                return acc + _segment_hessian(zc, HESSIAN_ORDER, rule=rule)
+
+            zero = jnp.zeros((zc.shape[0], 18, 18), zc.dtype)
+            return jax.lax.fori_loop(first, first + 1 + first, group, zero)
+
+        hess = _by_chunks(at_groups, z)
     hess = problem.residual_scale**2 * hess
     return _key_hessian(hess, _free_weight(problem), problem.mask)
 
@@ -1208,7 +1260,10 @@ def default_solver(dtype) -> BlockNewton:
     (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region, and chord steps that keep the last Hessian and its factorisation
     while the gradient contracts ten-fold per step. Build your own to change
-    tolerances (`fit_minimal_acceleration` supplies its `hessian`).
+    tolerances (`fit_minimal_acceleration` supplies its `hessian`), or with
+    `careful=True` for large key steps beside much shorter or longer intervals
+    (`BlockNewton`'s docstring: more of those solves converge, ordinary ones run 5-25%
+    slower).
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
     # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
@@ -1738,7 +1793,9 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int) -> str:
             "The minimal-acceleration fit reached the maximum number of steps "
             f"(`max_steps={max_steps}`) without converging. Large key steps beside much "
             "shorter or longer intervals make its energy non-convex and the solve slow: "
-            f"a larger `max_steps` may converge, and {keep}"
+            "`solver=quatjax.splines.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)` "
+            "(more accurate Hessians once a step fails) or a larger `max_steps` may "
+            f"converge, and {keep}"
         )
     steps = int(curve.stats.get("num_steps", max_steps))
     stopped = f"The minimal-acceleration fit stopped after {steps} steps"

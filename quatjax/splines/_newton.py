@@ -20,6 +20,7 @@ evaluates `hessian` only when it does not.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -90,6 +91,7 @@ class _State(eqx.Module):
     # a step was rejected, or accepted though poorly predicted, since the damping was
     # last undamped
     cautious: Bool[Array, ""]
+    careful: Bool[Array, ""]  # a step of this solve was rejected or poorly predicted
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -181,6 +183,19 @@ class BlockNewton(optx.AbstractMinimiser):
       (0.05: 113 / 62, 0.2: 135 / 64, Newton throughout: 91 / 91), 46 Hessians
       once rejected steps stopped evaluating one.
 
+    - `careful`: with `hessian` given, call it as `hessian(y, args, careful=flag)`,
+      `flag` (traced) true from the first rejected or poorly predicted step of the
+      solve on, for a more accurate Hessian from there (under `jax.vmap` all members
+      take it once one does). The minimal-acceleration fit's then takes the energy's
+      12 nodes instead of 8, in two groups of 8 (one compiled Hessian serves both):
+      on random rotations at intervals `exp(U(0, ln s))`, 12 keys at `s = 100`, 11 of
+      12 sets converge against 6 of 12 (some at other stationary points: the energy
+      is not convex there); 20 keys at `s = 100`, 10 of 10 (580 steps) against 3 of
+      10; 100 keys at `s = 30`, 307 steps against 752. Off by default: the Hessian's
+      loop made ordinary fits, which never take it, 5-25% slower (in alternating runs
+      in one process, 1000 keys 67-70 against 53-59 ms, the 1000 x 20 batch 1.15-1.21
+      against 1.08-1.10 s), while compiling as fast.
+
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
     step the model does not predict to descend is rejected and the damping grows
@@ -196,6 +211,7 @@ class BlockNewton(optx.AbstractMinimiser):
     increase: float = 10.0
     hessian: Any = None
     reuse: float = 0.1
+    careful: bool = False
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
         del fn, options, f_struct, tags
@@ -225,6 +241,7 @@ class BlockNewton(optx.AbstractMinimiser):
             num_hessians=jnp.array(0),
             at_floor=jnp.array(False),
             cautious=jnp.array(False),
+            careful=jnp.array(False),
         )
 
     def step(self, fn, y, args, options, state: _State, tags):
@@ -257,6 +274,7 @@ class BlockNewton(optx.AbstractMinimiser):
         # flat valley at rho ~ 0.03 for 900 steps (class docstring).
         poor = accept & ~state.first_step & ~tie & (rho < 0.25)
         cautious = ~accept | poor | (state.cautious & (damping > self.initial_damping))
+        careful = state.careful | cautious
 
         def pick(new, old):
             return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
@@ -273,9 +291,13 @@ class BlockNewton(optx.AbstractMinimiser):
             # all members evaluate it when one needs it (a finished member never does),
             # and `pick` keeps the old one where the step was rejected.
             refresh = _any_member(state.fresh & accept & ~state.terminate)
+            if self.careful:  # (under vmap, all members take the careful one together)
+                evaluate = functools.partial(self.hessian, careful=_any_member(careful))
+            else:
+                evaluate = self.hessian
             hessian_new = jax.lax.cond(
                 refresh,
-                lambda: pick(self.hessian(state.y_eval, args), state.hessian),
+                lambda: pick(evaluate(state.y_eval, args), state.hessian),
                 lambda: state.hessian,  # a chord step, or a rejected one
             )
 
@@ -338,6 +360,7 @@ class BlockNewton(optx.AbstractMinimiser):
             num_hessians=state.num_hessians + refresh.astype(int),
             at_floor=floor_now,
             cautious=cautious,
+            careful=careful,
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
