@@ -632,6 +632,7 @@ def _basis_products(order: int) -> np.ndarray:
 
 
 def _products_of(basis: np.ndarray) -> np.ndarray:
+    """`_basis_products` of a basis `(3, g, 6 + N_BUBBLES)` at any nodes."""
     b = basis[:, :, _UNKNOWN_DATA]  # (d, g, m)
     return np.einsum("dgm,egn->gdemn", b, b)
 
@@ -1788,12 +1789,13 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int) -> str:
     """What an eager fit that did not converge raises (`throw=True`): what stopped its
     solve, and what to try."""
     keep = "`throw=False` returns the curve as it is, with `curve.result` and `curve.stats`."
+    tol = default_solver(curve.keys.dtype).rtol  # the default's tolerance, in the curve's dtype
     if bool(curve.result == optx.RESULTS.nonlinear_max_steps_reached):
         return (
             "The minimal-acceleration fit reached the maximum number of steps "
             f"(`max_steps={max_steps}`) without converging. Large key steps beside much "
             "shorter or longer intervals make its energy non-convex and the solve slow: "
-            "`solver=quatjax.splines.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)` "
+            f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, careful=True)` "
             "(more accurate Hessians once a step fails) or a larger `max_steps` may "
             f"converge, and {keep}"
         )
