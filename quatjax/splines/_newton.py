@@ -191,7 +191,8 @@ class BlockNewton(optx.AbstractMinimiser):
       on random rotations at intervals `exp(U(0, ln s))`, 12 keys at `s = 100`, 11 of
       12 sets converge against 6 of 12 (some at other stationary points: the energy
       is not convex there); 20 keys at `s = 100`, 10 of 10 (577 steps) against 3 of
-      10; 100 keys at `s = 30`, 307 steps against 752. Off by default: the Hessian's
+      10; 100 keys at `s = 30`, 307 steps against 752; 20-key walks of 150-degree
+      steps at intervals `10^U(-2, 0)`, 19 of 20 against 2 of 20. Off by default: the Hessian's
       loop made ordinary fits, which never take it, 5-25% slower (in alternating runs
       in one process, 1000 keys 67-70 against 53-59 ms, the 1000 x 20 batch 1.15-1.21
       against 1.08-1.10 s), while compiling as fast.
