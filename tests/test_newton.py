@@ -258,6 +258,17 @@ def test_newton_stops_where_the_energy_reaches_its_rounding():
     assert float(jnp.max(qj.distance(c(jnp.asarray(times)), jnp.asarray(keys)))) < 1e-12
 
 
+def _assert_at_newtons_limit(c, times, keys, careful=False):
+    """`c` is where Newton at every step (the fit's Hessian) reaches at 1e-12: J to 1e-11,
+    the velocities to 1e-8 of their largest."""
+    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0, careful=careful)
+    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(
+        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
+    )
+
+
 def test_damping_after_a_rejection_follows_nielsen():
     """120-degree steps beside intervals up to 100x longer: a well-predicted step
     divided the damping by 100 and the nearly undamped step after it was rejected,
@@ -270,12 +281,7 @@ def test_damping_after_a_rejection_follows_nielsen():
     times = np.concatenate([[0.0], np.cumsum(dt)])
     c = qs.fit_minimal_acceleration(times, keys)  # raises if the solve ran out of steps
     assert int(c.stats["num_steps"]) < 256
-    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0)  # its Hessian: the fit's
-    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
-    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
-    np.testing.assert_allclose(
-        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
-    )
+    _assert_at_newtons_limit(c, times, keys)
 
 
 def test_a_poorly_predicted_step_makes_the_damping_cautious():
@@ -289,12 +295,7 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
     times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(30), n - 1)))])
     c = qs.fit_minimal_acceleration(times, keys)
     assert int(c.stats["num_steps"]) < 60
-    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0)
-    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
-    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
-    np.testing.assert_allclose(
-        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
-    )
+    _assert_at_newtons_limit(c, times, keys)
 
 
 def test_careful_hessians_take_the_energys_nodes():
@@ -312,12 +313,7 @@ def test_careful_hessians_take_the_energys_nodes():
     careful = qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)
     c = qs.fit_minimal_acceleration(times, keys, solver=careful)  # raises if not solved
     assert int(c.stats["num_steps"]) < 60
-    newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0, careful=True)
-    ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
-    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
-    np.testing.assert_allclose(
-        c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
-    )
+    _assert_at_newtons_limit(c, times, keys, careful=True)
     assert float(qs.energy(c)) < float(qs.energy(stuck))
     # the grouped 12-node Hessian is the 12-node one
     problem = m._Problem(

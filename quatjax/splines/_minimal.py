@@ -1018,7 +1018,8 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
         hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
     else:
         tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
-        first = jnp.where(careful, 1, 0)
+        # groups 0 (8 nodes), or 1 and 2 (the 12-node rule)
+        first, stop = jnp.where(careful, 1, 0), jnp.where(careful, 3, 1)
 
         def at_groups(zc):
             def group(i, acc):
@@ -1026,7 +1027,7 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
                 return acc + _segment_hessian(zc, HESSIAN_ORDER, rule=rule)
 
             zero = jnp.zeros((zc.shape[0], 18, 18), zc.dtype)
-            return jax.lax.fori_loop(first, first + 1 + first, group, zero)
+            return jax.lax.fori_loop(first, stop, group, zero)
 
         hess = _by_chunks(at_groups, z)
     hess = problem.residual_scale**2 * hess
@@ -1753,11 +1754,11 @@ def _where_inputs_fail(check: int, times, keys, v0, v1, member=None) -> tuple[st
     it (`where_inputs_fail`; the velocity checks give the velocity), and the batch's
     `member` where given."""
     messages = list(_INPUT_CHECKS)
-    if check < 3:
+    keys_checks = len(input_checks())  # `check_times_keys`' come first
+    if check < keys_checks:
         messages[check] = where_inputs_fail(check, times, keys, member=member)
     else:
-        name = _INPUT_CHECKS[check].split("`")[1]
-        v = v1 if check == 4 else v0
+        name, v = (("start_velocity", v0), ("end_velocity", v1))[check - keys_checks]
         messages[check] = in_member(f"{messages[check][:-1]}: {name} = {_entry(v)}.", member)
     return tuple(messages)
 
