@@ -245,6 +245,15 @@ def test_bad_input():
     # eagerly, with the fit's own account and what to try (inside a `jit`: optimistix's)
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=1`\)"):
         qs.fit_minimal_acceleration(times, keys, max_steps=1)
+    # the default already takes the careful Hessians; a solver without them is told of them
+    message = m._unsolved_message(c, 1)
+    assert "a larger `max_steps` may converge" in message and "careful=True" not in message
+    plain = qs.BlockNewton(rtol=1e-8, atol=1e-8)
+    for solver, dtype in [(plain, jnp.float64), (optx.BFGS(rtol=1e-8, atol=1e-8), jnp.float32)]:
+        curve = eqx.tree_at(lambda curve: curve.keys, c, c.keys.astype(dtype))
+        tol = "1e-08" if dtype == jnp.float64 else "0.0001"
+        want = f"BlockNewton(rtol={tol}, atol={tol}, careful=True)` (more accurate Hessians"
+        assert want in m._unsolved_message(curve, 1, solver)
     # another result: optimistix's message, then the steps taken
     other = eqx.tree_at(lambda curve: curve.result, c, optx.RESULTS.nonlinear_divergence)
     message = m._unsolved_message(other, 256)

@@ -46,6 +46,9 @@ _gradient_jvp = jit(lambda z, dz: jax.jvp(lambda z: m._segment_gradient(z)[1], (
 _residuals = jit(jax.vmap(m._one_segment))
 _jacobian = jit(m._segment_jacobian)
 N_KEYS = 12  # one key count for every fit here: one compilation
+# The default solver without its careful Hessians: for the damping's tests, whose counts
+# were measured on it
+PLAIN = qs.BlockNewton(rtol=1e-8, atol=1e-8)
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
@@ -273,13 +276,13 @@ def test_damping_after_a_rejection_follows_nielsen():
     """120-degree steps beside intervals up to 100x longer: a well-predicted step
     divided the damping by 100 and the nearly undamped step after it was rejected,
     over and over, until the solve ran out of its 256 steps. With Nielsen's update
-    after a rejection it converges (62 steps), to the point that Newton at every step
-    reaches at a tighter tolerance."""
+    after a rejection it converges (62 steps; the default, with its careful Hessians,
+    26), to the point that Newton at every step reaches at a tighter tolerance."""
     n = N_KEYS
     keys = walk(n, 120, seed=1)[1]
     dt = 10.0 ** np.random.default_rng(101).uniform(-2, 0, n - 1)
     times = np.concatenate([[0.0], np.cumsum(dt)])
-    c = qs.fit_minimal_acceleration(times, keys)  # raises if the solve ran out of steps
+    c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)  # raises if out of steps
     assert int(c.stats["num_steps"]) < 256
     _assert_at_newtons_limit(c, times, keys)
 
@@ -288,30 +291,32 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
     """Random rotations (steps up to 180 degrees) at intervals up to 30x apart: after a
     rejection the damping fell back below its initial value, and accepted steps along a
     nearly flat valley, each predicted ~30x too well (rho ~ 0.03), kept it there: 104
-    steps. Counting such steps as cautious (Nielsen's update) takes 43, to the point that
-    Newton at every step reaches at a tighter tolerance."""
+    steps. Counting such steps as cautious (Nielsen's update) takes 43 (the default, with
+    its careful Hessians, 19), to the point that Newton at every step reaches at a
+    tighter tolerance."""
     n, rng = N_KEYS, np.random.default_rng(7)
     keys = Rotation.random(n, random_state=7).as_quat(scalar_first=True)
     times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(30), n - 1)))])
-    c = qs.fit_minimal_acceleration(times, keys)
+    c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)
     assert int(c.stats["num_steps"]) < 60
     _assert_at_newtons_limit(c, times, keys)
 
 
 def test_careful_hessians_take_the_energys_nodes():
-    """Random rotations at intervals up to 100x apart: with the 8-node Hessian this set
-    runs out of its 256 steps (the model fails along segments that wind far). With
-    `careful=True` the Hessians after the first rejected or poorly predicted step take
-    the energy's 12 nodes, in two groups of 8 (equal to the 12-node Hessian to rounding),
-    and the solve converges (35 steps), to the point that Newton at every step reaches
-    at a tighter tolerance, and lower in J than where the default stopped."""
+    """Random rotations at intervals up to 100x apart: with the 8-node Hessian
+    throughout this set runs out of its 256 steps (the model fails along segments that
+    wind far). The default solver (`careful=True`) takes the energy's 12 nodes for the
+    Hessians after the first rejected or poorly predicted step, in two groups of 8
+    (equal to the 12-node Hessian to rounding), and the solve converges (35 steps), to
+    the point that Newton at every step reaches at a tighter tolerance, and lower in J
+    than where the 8-node solve stopped."""
     n, rng = N_KEYS, np.random.default_rng(1)
     keys = Rotation.random(n, random_state=1).as_quat(scalar_first=True)
     times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(100), n - 1)))])
-    stuck = qs.fit_minimal_acceleration(times, keys, throw=False)
+    stuck = qs.fit_minimal_acceleration(times, keys, solver=PLAIN, throw=False)
     assert stuck.result != optx.RESULTS.successful
-    careful = qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)
-    c = qs.fit_minimal_acceleration(times, keys, solver=careful)  # raises if not solved
+    assert qs.default_solver(jnp.float64).careful
+    c = qs.fit_minimal_acceleration(times, keys)  # raises if not solved
     assert int(c.stats["num_steps"]) < 60
     _assert_at_newtons_limit(c, times, keys, careful=True)
     assert float(qs.energy(c)) < float(qs.energy(stuck))

@@ -36,11 +36,12 @@ squares sum to J. Each touches the unknowns of two neighbouring keys only, so th
 Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
 minimiser), damped Newton steps on the Hessian (`_segment_hessian`: the
 Gauss-Newton part plus the curvature of the acceleration in closed form,
-`_node_alpha_hessian`), each an O(n) block Thomas solve, in a trust region, and
-chord steps that keep the last Hessian and its factorisation while the gradient
-(`_segment_gradient`) contracts fast; started from the flat cubic spline of the
-key steps (`_flat_start`, exact for keys about one axis) and working on unknowns
-scaled to the key intervals (`_Problem.scale`). Any optimistix least-squares
+`_node_alpha_hessian`; at 8 nodes, and at the energy's 12 from the first rejected or
+poorly predicted step of a solve on: `careful=True`), each an O(n) block Thomas solve,
+in a trust region, and chord steps that keep the last Hessian and its factorisation
+while the gradient (`_segment_gradient`) contracts fast; started from the flat cubic
+spline of the key steps (`_flat_start`, exact for keys about one axis) and working on
+unknowns scaled to the key intervals (`_Problem.scale`). Any optimistix least-squares
 solver, minimiser or root finder (or a jaxopt solver) can be passed instead.
 Gradients with respect to keys, times and end velocities come from the implicit
 function theorem (`_implicit`: the Hessian assembled from per-segment Hessians,
@@ -1014,7 +1015,7 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
     that one compiled Hessian serves both.
     """
     z = problem.segment_inputs(y * problem.scale)
-    if careful is False:  # (not `BlockNewton(careful=True)`): no loop, constant nodes
+    if careful is False:  # (a `BlockNewton(careful=False)`): no loop, constant nodes
         hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
     else:
         tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
@@ -1029,7 +1030,13 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
             zero = jnp.zeros((zc.shape[0], 18, 18), zc.dtype)
             return jax.lax.fori_loop(first, stop, group, zero)
 
-        hess = _by_chunks(at_groups, z)
+        # In one piece of 513-1024 segments the group loop made whole fits slower, though
+        # they never take the careful Hessian (1000 keys 58.6 against 48.6 ms, medians
+        # of alternating runs in one process; cause not found), in two pieces not (50.1);
+        # at 10-500 and 1200-10^4 keys, and in the 1000 x 20 batch, neither (within the
+        # noise of +-5%). So such a piece is split in two.
+        s = z.shape[0]
+        hess = _map_in_chunks(at_groups, z, CHUNK if s > CHUNK else CHUNK // 2)
     hess = problem.residual_scale**2 * hess
     return _key_hessian(hess, _free_weight(problem), problem.mask)
 
@@ -1261,11 +1268,13 @@ def default_solver(dtype) -> BlockNewton:
     `BlockNewton`: damped Newton steps on the block-tridiagonal Hessian of `J`
     (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region, and chord steps that keep the last Hessian and its factorisation
-    while the gradient contracts ten-fold per step. Build your own to change
-    tolerances (`fit_minimal_acceleration` supplies its `hessian`), or with
-    `careful=True` for large key steps beside much shorter or longer intervals
-    (`BlockNewton`'s docstring: more of those solves converge, ordinary ones run 5-25%
-    slower).
+    while the gradient contracts ten-fold per step; `careful=True`: from the first
+    rejected or poorly predicted step of a solve on, its Hessians take the energy's 12
+    nodes instead of 8 (`BlockNewton`'s docstring: more of the solves with large key
+    steps beside much shorter or longer intervals converge; ordinary ones, which never
+    take it, run as fast). Build your own to change tolerances
+    (`fit_minimal_acceleration` supplies its `hessian`), as `BlockNewton(rtol=...,
+    atol=..., careful=True)` to keep the careful Hessians.
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
     # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
@@ -1290,7 +1299,7 @@ def default_solver(dtype) -> BlockNewton:
     # Tolerances on the step and the energy change: J converges quadratically, and
     # at 1e-8 it is at machine precision and the unknowns within ~1e-8 of the limit.
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian)
+    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian, careful=True)
 
 
 def fit_minimal_acceleration(
@@ -1400,7 +1409,8 @@ def _top_level_fit(backend: str):
             if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
                 curve = _raise_unsolved(curve, unsolved, solver)
             else:  # concrete: optimistix's message, with the solve's own account
-                curve = eqx.error_if(curve, unsolved, _unsolved_message(curve, max_steps))
+                message = _unsolved_message(curve, max_steps, solver)
+                curve = eqx.error_if(curve, unsolved, message)
         return curve
 
     fit.program, fit.compiler_options = program, options
@@ -1786,19 +1796,25 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     return curve
 
 
-def _unsolved_message(curve: MinimalAcceleration, max_steps: int) -> str:
+def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -> str:
     """What an eager fit that did not converge raises (`throw=True`): what stopped its
-    solve, and what to try."""
+    solve, and what to try (`solver`: the fit's, `None` for the default)."""
     keep = "`throw=False` returns the curve as it is, with `curve.result` and `curve.stats`."
-    tol = default_solver(curve.keys.dtype).rtol  # the default's tolerance, in the curve's dtype
     if bool(curve.result == optx.RESULTS.nonlinear_max_steps_reached):
+        if solver is None or (isinstance(solver, BlockNewton) and solver.careful):
+            remedy = "a larger `max_steps` may converge"
+        else:  # the default's careful Hessians, at its tolerance in the curve's dtype
+            tol = default_solver(curve.keys.dtype).rtol
+            remedy = (
+                f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, "
+                "careful=True)` (more accurate Hessians once a step fails, as the "
+                "default solver takes them) or a larger `max_steps` may converge"
+            )
         return (
             "The minimal-acceleration fit reached the maximum number of steps "
             f"(`max_steps={max_steps}`) without converging. Large key steps beside much "
             "shorter or longer intervals make its energy non-convex and the solve slow: "
-            f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, careful=True)` "
-            "(more accurate Hessians once a step fails) or a larger `max_steps` may "
-            f"converge, and {keep}"
+            f"{remedy}, and {keep}"
         )
     steps = int(curve.stats.get("num_steps", max_steps))
     stopped = f"The minimal-acceleration fit stopped after {steps} steps"

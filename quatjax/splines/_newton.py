@@ -186,16 +186,23 @@ class BlockNewton(optx.AbstractMinimiser):
     - `careful`: with `hessian` given, call it as `hessian(y, args, careful=flag)`,
       `flag` (traced) true from the first rejected or poorly predicted step of the
       solve on, for a more accurate Hessian from there (under `jax.vmap` all members
-      take it once one does). The minimal-acceleration fit's then takes the energy's
-      12 nodes instead of 8, in two groups of 8 (one compiled Hessian serves both):
-      on random rotations at intervals `exp(U(0, ln s))`, 12 keys at `s = 100`, 11 of
-      12 sets converge against 6 of 12 (some at other stationary points: the energy
-      is not convex there); 20 keys at `s = 100`, 10 of 10 (577 steps) against 3 of
-      10; 100 keys at `s = 30`, 307 steps against 752; 20-key walks of 150-degree
-      steps at intervals `10^U(-2, 0)`, 19 of 20 against 2 of 20. Off by default: the Hessian's
-      loop made ordinary fits, which never take it, 5-25% slower (in alternating runs
-      in one process, 1000 keys 67-70 against 53-59 ms, the 1000 x 20 batch 1.15-1.21
-      against 1.08-1.10 s), while compiling as fast.
+      take it once one does). The minimal-acceleration fit's default solver has it on
+      (`default_solver`); its Hessian then takes the energy's 12 nodes instead of 8, in
+      two groups of 8 (one compiled Hessian serves both). Measured against the 8-node
+      Hessian throughout, on random rotations at intervals `exp(U(0, ln s))`: 12 keys
+      at `s = 100`, 11 of 12 sets converge against 6 of 12 (some at other stationary
+      points: the energy is not convex there); 20 keys at `s = 100`, 10 of 10 (577
+      steps) against 3 of 10; 100 keys at `s = 30`, 307 steps against 752; 20-key
+      walks of 150-degree steps at intervals `10^U(-2, 0)`, 19 of 20 against 2 of 20;
+      walks of 10, 100 and 1000 keys at 10, 60, 150 and 175 degrees, 117 steps
+      against 122 (the same at 10-60 degrees, where no step fails) and `J` equal;
+      30 walks of 6 and 20 keys at 5-150 degrees and intervals `10^U(-2, 0)`, all
+      converge in 677 steps against 2756 with 8 out of steps. Ordinary fits, which
+      never take it, run as fast (within +-5% at 10 to 10^4 keys and in the 1000 x 20
+      batch, alternating runs in one process), once the fit's Hessian splits pieces of
+      513-1024 segments in two (`_newton_hessian`: in one piece its loop had made
+      1000-key fits ~20% slower). Off by default here, since a `hessian` of one's own
+      must then accept the keyword.
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
