@@ -337,6 +337,17 @@ def test_careful_hessians_take_the_energys_nodes():
     (grouped, plain), want = hessians(y, problem)
     for got, ref in [*zip(grouped, want[0], strict=True), *zip(plain, want[1], strict=True)]:
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+    # under vmap (its rule: the members' segments as one list), each member's own; a
+    # batched flag is one decision for all, as `BlockNewton` makes it
+    zb, flags = jnp.stack([z, z[::-1]]), jnp.array([False, True])
+    batched = jit(jax.vmap(m._grouped_hessians))(zb, flags)
+    unbatched_z = jit(jax.vmap(m._grouped_hessians, in_axes=(None, 0)))(z, flags)
+    for j in range(2):
+        ref = m._grouped_hessians(zb[j], jnp.array(True))
+        atol = 1e-13 * float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(batched[j], ref, rtol=0, atol=atol)
+        ref = m._grouped_hessians(z, jnp.array(True))
+        np.testing.assert_allclose(unbatched_z[j], ref, rtol=0, atol=atol)
 
 
 def test_newton_recovers_from_a_bad_start():

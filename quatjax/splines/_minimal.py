@@ -1018,27 +1018,68 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
     if careful is False:  # (a `BlockNewton(careful=False)`): no loop, constant nodes
         hess = _by_chunks(functools.partial(_segment_hessian, order=HESSIAN_ORDER), z)
     else:
-        tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
-        # groups 0 (8 nodes), or 1 and 2 (the 12-node rule)
-        first, stop = jnp.where(careful, 1, 0), jnp.where(careful, 3, 1)
-
-        def at_groups(zc):
-            def group(i, acc):
-                rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
-                return acc + _segment_hessian(zc, HESSIAN_ORDER, rule=rule)
-
-            zero = jnp.zeros((zc.shape[0], 18, 18), zc.dtype)
-            return jax.lax.fori_loop(first, stop, group, zero)
-
-        # In one piece of 513-1024 segments the group loop made whole fits slower, though
-        # they never take the careful Hessian (1000 keys 58.6 against 48.6 ms, medians
-        # of alternating runs in one process; cause not found), in two pieces not (50.1);
-        # at 10-500 and 1200-10^4 keys, and in the 1000 x 20 batch, neither (within the
-        # noise of +-5%). So such a piece is split in two.
-        s = z.shape[0]
-        hess = _map_in_chunks(at_groups, z, CHUNK if s > CHUNK else CHUNK // 2)
+        hess = _grouped_hessians(z, careful)
     hess = problem.residual_scale**2 * hess
     return _key_hessian(hess, _free_weight(problem), problem.mask)
+
+
+def _group_loop(z: Array, careful: Array) -> Array:
+    """`_segment_hessian` `(S, 18, 18)` of the segment inputs `z` at the 8-node rule,
+    or with `careful` at the 12-node one in two groups of 8 (`_hessian_rules`): a loop
+    over groups 0, or 1 and 2, in one piece."""
+    tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
+
+    def group(i, acc):
+        rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
+        return acc + _segment_hessian(z, HESSIAN_ORDER, rule=rule)
+
+    zero = jnp.zeros((z.shape[0], 18, 18), z.dtype)
+    return jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
+
+
+@jax.custom_batching.custom_vmap
+def _grouped_hessians(z: Array, careful: Array) -> Array:
+    """`_group_loop` in pieces of at most `CHUNK` segments, or of at most `CHUNK / 2`
+    where there are at most `CHUNK`; under `jax.vmap`, on the members' segments as one
+    list, in pieces of at most `CHUNK`.
+
+    Measured against the loop-free 8-node Hessian (`careful=False`) in whole fits, which
+    never take the careful one (medians of alternating runs in one process): in one
+    piece of 513-1024 segments the loop made them slower, 1000 keys 58.6-68.3 against
+    48.6-58.8 ms (on one core as on two; cause not found), in two pieces 1.03-1.07x
+    (median ratios of 25 rounds; 100 keys 1.00x, 10^4 keys 0.98x). Under `jax.vmap`
+    the 1000 x 20 batch (chunks of ~1007 segments, `_solve_members`) took 1.05x the
+    time with the loop batched over the members, 1.00x on their segments as one list
+    of ~1007, and 1.15x in pieces of at most 512 (median ratios of 15 rounds); sharded
+    over two CPU devices, 0.94x.
+    """
+    rows = z.shape[0]
+    return _map_in_chunks(
+        lambda zc: _group_loop(zc, careful), z, CHUNK if rows > CHUNK else CHUNK // 2
+    )
+
+
+@_grouped_hessians.def_vmap
+def _grouped_hessians_rule(axis_size, in_batched, z, careful):
+    # Pieces of whole segment ranges across the members (the Hessians are per segment):
+    # a batch sharded over devices along its members stays so, unpadded. One decision
+    # for all members, as `BlockNewton` makes it (`_any_member`).
+    z_batched, careful_batched = in_batched
+    if careful_batched:
+        careful = jnp.any(careful)
+    if not z_batched:
+        z = jnp.broadcast_to(z, (axis_size, *z.shape))
+    members, segments = z.shape[:2]
+
+    def piece(zc):  # (segments of the piece, members, _Z_SIZE)
+        # rows member by member: a members' axis sharded in blocks stays so (with the
+        # segments outermost, XLA gathered it)
+        zm = jnp.swapaxes(zc, 0, 1)
+        out = _group_loop(zm.reshape(members * zm.shape[1], -1), careful)
+        return jnp.swapaxes(out.reshape(*zm.shape[:2], 18, 18), 0, 1)
+
+    out = _map_in_chunks(piece, jnp.swapaxes(z, 0, 1), max(1, CHUNK // members))
+    return jnp.swapaxes(out, 0, 1), True
 
 
 def _free_weight(problem: _Problem) -> Array:

@@ -198,11 +198,11 @@ class BlockNewton(optx.AbstractMinimiser):
       against 122 (the same at 10-60 degrees, where no step fails) and `J` equal;
       30 walks of 6 and 20 keys at 5-150 degrees and intervals `10^U(-2, 0)`, all
       converge in 677 steps against 2756 with 8 out of steps. Ordinary fits, which
-      never take it, run as fast (within +-5% at 10 to 10^4 keys and in the 1000 x 20
-      batch, alternating runs in one process), once the fit's Hessian splits pieces of
-      513-1024 segments in two (`_newton_hessian`: in one piece its loop had made
-      1000-key fits ~20% slower). Off by default here, since a `hessian` of one's own
-      must then accept the keyword.
+      never take it, run about as fast (median ratios of alternating runs in one
+      process: 100 keys 1.00x, 1000 keys 1.03-1.07x, 10^4 keys 0.98x, the 1000 x 20
+      batch 1.00x, 0.94x sharded over two CPU devices; `_minimal._grouped_hessians`
+      for how). Off by default here, since a `hessian` of one's own must then accept
+      the keyword.
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
