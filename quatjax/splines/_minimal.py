@@ -1366,11 +1366,12 @@ def fit_minimal_acceleration(
     - `start_velocity`, `end_velocity`: optional world-frame angular velocities
       (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
       (zero angular acceleration).
-    - `solver`: `None` (`default_solver`: `BlockNewton`), any optimistix root
-      finder (applied to `grad J`), minimiser (to `J`) or least-squares solver
-      (to the residuals whose squares sum to `J`); or a jaxopt solver instance
-      built with `fun=None` / `residual_fun=None` (e.g. `jaxopt.LBFGS(fun=None)`,
-      `jaxopt.LevenbergMarquardt(residual_fun=None)`), which quatjax fills in.
+    - `solver`: `None` (`default_solver`: `BlockNewton(..., careful=True)`), any
+      optimistix root finder (applied to `grad J`), minimiser (to `J`) or
+      least-squares solver (to the residuals whose squares sum to `J`); or a jaxopt
+      solver instance built with `fun=None` / `residual_fun=None` (e.g.
+      `jaxopt.LBFGS(fun=None)`, `jaxopt.LevenbergMarquardt(residual_fun=None)`),
+      which quatjax fills in.
     - `max_steps`: the solver's iteration limit.
     - `throw`: raise if the solve does not converge (also under `jit`); with
       `False`, inspect `curve.result`.
