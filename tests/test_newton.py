@@ -350,6 +350,27 @@ def test_careful_hessians_take_the_energys_nodes():
         np.testing.assert_allclose(unbatched_z[j], ref, rtol=0, atol=atol)
 
 
+def test_careful_hessians_under_vmap():
+    """A vmapped batch whose first member is the careful test's hard set (out of steps
+    with the 8-node Hessian) and the others ordinary walks: the members take the careful
+    Hessians together once one fails a step (`_grouped_hessians`' rule), and each ends
+    where its own fit does (measured: the hard one in the same 35 steps, J to 4e-14)."""
+    n, rng = N_KEYS, np.random.default_rng(1)
+    keys = Rotation.random(n, random_state=1).as_quat(scalar_first=True)
+    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(100), n - 1)))])
+    batch = [(times, keys)] + [walk(n, step, seed=20 + i) for i, step in enumerate((30, 60))]
+    t = jnp.stack([jnp.asarray(b[0]) for b in batch])
+    k = jnp.stack([jnp.asarray(b[1]) for b in batch])
+    fitted = jax.vmap(qs.fit_minimal_acceleration)(t, k)  # raises if a member is unsolved
+    assert int(fitted.stats["num_steps"][0]) < 60
+    energies = jax.vmap(qs.energy)(fitted)
+    for i in range(len(batch)):
+        one = qs.fit_minimal_acceleration(t[i], k[i])
+        np.testing.assert_allclose(float(energies[i]), float(qs.energy(one)), rtol=1e-10)
+        scale = float(jnp.max(jnp.abs(one.velocities)))
+        np.testing.assert_allclose(fitted.velocities[i], one.velocities, atol=1e-7 * scale)
+
+
 def test_newton_recovers_from_a_bad_start():
     """A start far from the optimum (indefinite Hessian): the trust region still descends."""
     n = N_KEYS
