@@ -1069,7 +1069,7 @@ def _grouped_hessians_rule(axis_size, in_batched, z, careful):
         careful = jnp.any(careful)
     if not z_batched:
         z = jnp.broadcast_to(z, (axis_size, *z.shape))
-    members, segments = z.shape[:2]
+    members = z.shape[0]
 
     def piece(zc):  # (segments of the piece, members, _Z_SIZE)
         # rows member by member: a members' axis sharded in blocks stays so (with the
@@ -1313,7 +1313,7 @@ def default_solver(dtype) -> BlockNewton:
     rejected or poorly predicted step of a solve on, its Hessians take the energy's 12
     nodes instead of 8 (`BlockNewton`'s docstring: more of the solves with large key
     steps beside much shorter or longer intervals converge; ordinary ones, which never
-    take it, run as fast). Build your own to change tolerances
+    take it, run about as fast). Build your own to change tolerances
     (`fit_minimal_acceleration` supplies its `hessian`), as `BlockNewton(rtol=...,
     atol=..., careful=True)` to keep the careful Hessians.
     """
