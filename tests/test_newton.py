@@ -51,6 +51,15 @@ N_KEYS = 12  # one key count for every fit here: one compilation
 PLAIN = qs.BlockNewton(rtol=1e-8, atol=1e-8)
 
 
+def _random_rotations(seed: int, spread: float, n: int = N_KEYS):
+    """`(times, keys)`: `n` random rotations (steps up to 180 degrees) at intervals
+    `exp(U(0, ln spread))`, so up to `spread` apart."""
+    rng = np.random.default_rng(seed)
+    keys = Rotation.random(n, random_state=seed).as_quat(scalar_first=True)
+    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(spread), n - 1)))])
+    return times, keys
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("scale", [1e-4, 0.3, 0.99, 1.01, 2.5])
 def test_node_alpha_hessian_equals_autodiff(dtype, scale):
@@ -294,9 +303,7 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
     steps. Counting such steps as cautious (Nielsen's update) takes 43 (the default, with
     its careful Hessians, 19), to the point that Newton at every step reaches at a
     tighter tolerance."""
-    n, rng = N_KEYS, np.random.default_rng(7)
-    keys = Rotation.random(n, random_state=7).as_quat(scalar_first=True)
-    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(30), n - 1)))])
+    times, keys = _random_rotations(7, 30)
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)
     assert int(c.stats["num_steps"]) < 60
     _assert_at_newtons_limit(c, times, keys)
@@ -310,9 +317,8 @@ def test_careful_hessians_take_the_energys_nodes():
     (equal to the 12-node Hessian to rounding), and the solve converges (35 steps), to
     the point that Newton at every step reaches at a tighter tolerance, and lower in J
     than where the 8-node solve stopped."""
-    n, rng = N_KEYS, np.random.default_rng(1)
-    keys = Rotation.random(n, random_state=1).as_quat(scalar_first=True)
-    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(100), n - 1)))])
+    n = N_KEYS
+    times, keys = _random_rotations(1, 100)
     stuck = qs.fit_minimal_acceleration(times, keys, solver=PLAIN, throw=False)
     assert stuck.result != optx.RESULTS.successful
     assert qs.default_solver(jnp.float64).careful
@@ -355,9 +361,8 @@ def test_careful_hessians_under_vmap():
     with the 8-node Hessian) and the others ordinary walks: the members take the careful
     Hessians together once one fails a step (`_grouped_hessians`' rule), and each ends
     where its own fit does (measured: the hard one in the same 35 steps, J to 4e-14)."""
-    n, rng = N_KEYS, np.random.default_rng(1)
-    keys = Rotation.random(n, random_state=1).as_quat(scalar_first=True)
-    times = np.concatenate([[0.0], np.cumsum(np.exp(rng.uniform(0, np.log(100), n - 1)))])
+    n = N_KEYS
+    times, keys = _random_rotations(1, 100)
     batch = [(times, keys)] + [walk(n, step, seed=20 + i) for i, step in enumerate((30, 60))]
     t = jnp.stack([jnp.asarray(b[0]) for b in batch])
     k = jnp.stack([jnp.asarray(b[1]) for b in batch])

@@ -644,7 +644,7 @@ def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     `(weights, basis, products)` stacked over 3 groups: group 0 the `HESSIAN_ORDER`-node
     Gauss-Legendre rule; groups 1 and 2 the `QUAD_ORDER`-node rule of the energy, its
     first `HESSIAN_ORDER` nodes and the rest, filled with nodes of weight zero. One
-    compiled Hessian of `HESSIAN_ORDER` nodes then serves both (`_newton_hessian`)."""
+    compiled Hessian of `HESSIAN_ORDER` nodes then serves both (`_group_loop`)."""
     g, q = HESSIAN_ORDER, QUAD_ORDER
     x8, w8 = np.polynomial.legendre.leggauss(g)
     x12, w12 = np.polynomial.legendre.leggauss(q)
