@@ -570,13 +570,34 @@ def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, tuple[Arr
     return d, jnp.concatenate([top, bottom], axis=-2), coef
 
 
-def _node_values(z: Array, basis: np.ndarray, data: Array) -> tuple[Array, Array]:
-    """The basis in time derivatives `ps` `(S, d, g, m)` (`1/h` per u-derivative) and
-    `y = (r, r', r'')` `(S, g, 3, 3)` at its nodes, from the Hermite data `(S, 8, 3)`."""
-    h = z[:, -1]
-    scale = _per_order(h)  # (S, 3)
-    ps = jnp.asarray(basis, z.dtype)[None] * scale[:, :, None, None]
-    return ps, jnp.einsum("sdgm,sml->sgdl", ps, data)
+def _node_values(z: Array, basis, data: Array) -> tuple[Array, Array]:
+    """`h^-d` `(S, 3)` per u-derivative `d` (`_per_order`) and `y = (r, r', r'')`
+    `(S, g, 3, 3)` at the nodes of `basis` `(d, g, m)`, from the Hermite data `(S, 8, 3)`."""
+    scale = _per_order(z[:, -1])
+    return scale, _to_nodes(basis, scale, data)
+
+
+def _to_nodes(basis, factor: Array, data: Array) -> Array:
+    """`sum_m basis[d, g, m] factor[s, d] data[s, m, l]` `(S, g, d, l)`: the segment
+    polynomials (or their tangents) at the nodes, `factor` the `h^-d` of each order.
+
+    One product with the constant basis, the factor applied after it. With the factor
+    folded into a per-segment basis `(S, d, g, m)` first (as before), XLA's CPU code
+    wrote that basis out and ran a batched product of tiny matrices, one per segment:
+    in alternating runs, the energy's gradient took 2.58 against 3.82 ms for 53 vmapped
+    fits of 20 keys (1007 segments) and 2.66 against 3.65 ms at 1000 keys, the 8-node
+    Hessian 0.93-0.95x, and whole fits 0.88x (the 53 fits), 0.93x (1000 keys) and 0.81x
+    (10^4 keys), equal to 1e-13.
+    """
+    y = jnp.einsum("dgm,sml->sgdl", jnp.asarray(basis, data.dtype), data)
+    return y * factor[:, None, :, None]
+
+
+def _from_nodes(basis, factor: Array, grad_y: Array) -> Array:
+    """The transpose of `_to_nodes`: `sum_{d,g} basis[d, g, m] factor[s, d] grad_y[s, g, d, l]`
+    `(S, m, l)`, node gradients back to the Hermite data."""
+    scaled = grad_y * factor[:, None, :, None]
+    return jnp.einsum("dgm,sgdl->sml", jnp.asarray(basis, grad_y.dtype), scaled)
 
 
 def _hermite_data(z: Array, rdot1: Array, rddot1: Array) -> Array:
@@ -599,7 +620,8 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     Jacobian `(6, 9)` by forward mode and the per-node `dy / d unknowns` of the
     Hessian; reverse mode through `_node_alpha` instead of the node Jacobian: 4.4
     ms; then 2.7 against 3.6 ms with `_node_alpha_gradient` in place of the node
-    Jacobian `_node_alpha_jacobian` and its product with `l_g`.
+    Jacobian `_node_alpha_jacobian` and its product with `l_g`; then ~0.7x that with the
+    constant basis applied before the `1/h` (`_to_nodes`, `_from_nodes`).
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     h = z[:, -1]
@@ -608,12 +630,12 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     (rdot1, rddot1), right_vjp = jax.vjp(
         lambda w, a: _right_data(delta, w, a), z[:, 12:15], z[:, 15:18]
     )
-    ps, y = _node_values(z, _basis_at_nodes(), _hermite_data(z, rdot1, rddot1))
+    basis = _basis_at_nodes()
+    scale, y = _node_values(z, basis, _hermite_data(z, rdot1, rddot1))
     ys = y.reshape(*y.shape[:2], 9)
     sw2 = hh * weights[None, :]  # s_g^2
     alpha, grad_y = _node_alpha_gradient(ys, sw2)
-    grad_y = grad_y.reshape(y.shape)
-    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    gd = _from_nodes(basis, scale, grad_y.reshape(y.shape))  # dE / d data
     g_w1, g_a1 = right_vjp((hh * gd[:, 4], hh * hh * gd[:, 5]))
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
     grad = [hh * gd[:, 1], hh * hh * gd[:, 2], gd[:, 6], gd[:, 7], g_w1, g_a1]
@@ -707,7 +729,7 @@ def _segment_hessian(
     rdot1, rddot1 = _right_data(delta, w1, a1)
     dmat, dright, coef_c = _right_jacobian(delta, rdot1)
     data = _hermite_data(z, rdot1, rddot1)
-    ps, y = _node_values(z, basis, data)
+    scale, y = _node_values(z, basis, data)
     ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
@@ -716,10 +738,10 @@ def _segment_hessian(
     grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
-    gd = jnp.einsum("sdgm,sgdl->sml", ps, grad_y)  # dE / d data
+    gd = _from_nodes(basis, scale, grad_y)  # dE / d data
     mu = jnp.concatenate([hh * gd[:, 4], hh * hh * gd[:, 5]], axis=-1)  # dE / d rho
     if dtheta is not None:
-        tangent = _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu)
+        tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
@@ -748,7 +770,7 @@ def _segment_hessian(
     return hess if dtheta is None else (hess, tangent)
 
 
-def _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu) -> Array:
+def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array:
     """`d (dE / d unknowns)` `(S, 18)` along `dtheta = (d delta, d h)` `(S, 4)`, the
     unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
     differentiated: the node values `y_g = P_g D` move with the data `D` and with the
@@ -771,13 +793,13 @@ def _input_tangent(z, dtheta, ps, data, curv, grad_y, gd, mu) -> Array:
     ddata = [zero, dhh * w0, 2.0 * hh * dhh * a0, ddelta, dhh * rdot1 + hh * drdot1]
     ddata += [2.0 * hh * dhh * rddot1 + hh * hh * drddot1, zero, zero]
     ddata = jnp.stack(ddata, axis=1)  # (S, 8, 3)
-    # ps = phi^(d) h^-d: d ps = -d (dh / h) ps
+    # the factors h^-d: d h^-d = -d (dh / h) h^-d
     rel = dh / h
-    dps = ps * (-jnp.arange(3, dtype=z.dtype)[None, :] * rel[:, None])[:, :, None, None]
-    dy = jnp.einsum("sdgm,sml->sgdl", dps, data) + jnp.einsum("sdgm,sml->sgdl", ps, ddata)
+    dscale = scale * (-jnp.arange(3, dtype=z.dtype)[None, :] * rel[:, None])
+    dy = _to_nodes(basis, dscale, data) + _to_nodes(basis, scale, ddata)
     dgy = jnp.einsum("sgij,sgj->sgi", curv, dy.reshape(s_count, order, 9))
     dgy = dgy.reshape(grad_y.shape) + rel[:, None, None, None] * grad_y
-    dgd = jnp.einsum("sdgm,sgdl->sml", dps, grad_y) + jnp.einsum("sdgm,sgdl->sml", ps, dgy)
+    dgd = _from_nodes(basis, dscale, grad_y) + _from_nodes(basis, scale, dgy)
     dmu = (dhh * gd[:, 4] + hh * dgd[:, 4], 2.0 * hh * dhh * gd[:, 5] + hh * hh * dgd[:, 5])
 
     def right_vjp(d, m):  # (dE / d omega_1, dE / d alpha_1) = J_rho(d)^T m
