@@ -240,7 +240,7 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     c = qs.fit_minimal_acceleration(times, keys)
     assert isinstance(qs.default_solver(jnp.float64), qs.BlockNewton)
     steps, hessians = int(c.stats["num_steps"]), int(c.stats["num_hessians"])
-    # measured: 5-7 steps with one Hessian at 10-60 degrees, 13-21 steps with 6-12
+    # measured: 4-6 steps with one Hessian at 10-60 degrees, 12-23 steps with 7-12
     # Hessians at 175 (Newton throughout: 4 and 7-21; Gauss-Newton: 7-11 and 116-256)
     assert steps <= (8 if step == 60 else 25), steps
     assert hessians <= (1 if step == 60 else steps), hessians
@@ -285,8 +285,8 @@ def test_damping_after_a_rejection_follows_nielsen():
     """120-degree steps beside intervals up to 100x longer: a well-predicted step
     divided the damping by 100 and the nearly undamped step after it was rejected,
     over and over, until the solve ran out of its 256 steps. With Nielsen's update
-    after a rejection it converges (62 steps; the default, with its careful Hessians,
-    26), to the point that Newton at every step reaches at a tighter tolerance."""
+    after a rejection it converges (66 steps; the default, with its careful Hessians,
+    30), to the point that Newton at every step reaches at a tighter tolerance."""
     n = N_KEYS
     keys = walk(n, 120, seed=1)[1]
     dt = 10.0 ** np.random.default_rng(101).uniform(-2, 0, n - 1)
@@ -300,8 +300,8 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
     """Random rotations (steps up to 180 degrees) at intervals up to 30x apart: after a
     rejection the damping fell back below its initial value, and accepted steps along a
     nearly flat valley, each predicted ~30x too well (rho ~ 0.03), kept it there: 104
-    steps. Counting such steps as cautious (Nielsen's update) takes 43 (the default, with
-    its careful Hessians, 19), to the point that Newton at every step reaches at a
+    steps. Counting such steps as cautious (Nielsen's update) takes 42 (the default, with
+    its careful Hessians, 21), to the point that Newton at every step reaches at a
     tighter tolerance."""
     times, keys = _random_rotations(7, 30)
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)

@@ -39,8 +39,9 @@ Gauss-Newton part plus the curvature of the acceleration in closed form,
 `_node_alpha_hessian`; at 8 nodes, and at the energy's 12 from the first rejected or
 poorly predicted step of a solve on: `careful=True`), each an O(n) block Thomas solve,
 in a trust region, and chord steps that keep the last Hessian and its factorisation
-while the gradient (`_segment_gradient`) contracts fast; started from the flat cubic
-spline of the key steps (`_flat_start`, exact for keys about one axis) and working on
+while the gradient (`_segment_gradient`) contracts fast; started from the C2 curve of
+cubic rotation vectors without the curvature term (`_flat_start`, exact for keys about
+one axis) and working on
 unknowns scaled to the key intervals (`_Problem.scale`). Any optimistix least-squares
 solver, minimiser or root finder (or a jaxopt solver) can be passed instead.
 Gradients with respect to keys, times and end velocities come from the implicit
@@ -1929,41 +1930,63 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
 
 
 def _flat_start(problem: _Problem) -> Array:
-    """Warm start: the C2 cubic spline of the key steps, each key in its own frame.
+    """Warm start: the C2 curve of cubic rotation vectors, without the curvature term.
 
-    With `d_i = Log(q_i^-1 q_i+1)` (rad, the same vector in the frames of keys `i`
-    and `i+1`) and `R_i` its rotation (frame `i+1` to frame `i`), the cubic on each
-    segment with end slopes `m_i`, `R_i m_i+1` is C2 at key `i` when
+    With `d_i = Log(q_i^-1 q_i+1)` and `J_i = J_r(d_i)`, segment `i` as `q_i Exp(r(u))`
+    with `r` cubic, `r(0) = 0`, `r(1) = d_i` and end rates `m_i`, `J_i^-1 m_i+1` (the
+    body rates at its keys, `_right_data`) has the acceleration `r''(0) / h_i^2` at key
+    `i` and `J_i r''(1) / h_i^2 + C_i` at key `i+1`, `C_i` the curvature term of
+    `_so3.body_rates` (quadratic in the rates). Dropping `C`, the curve is C2 at key
+    `i` when
 
-        R_i-1^T m_i-1 / h_i-1 + 2 (1/h_i-1 + 1/h_i) m_i + R_i m_i+1 / h_i
+        J_i-1 m_i-1 / h_i-1 + 2 (1/h_i-1 + 1/h_i) m_i + J_i^-1 m_i+1 / h_i
             = 3 (d_i-1 / h_i-1^2 + d_i / h_i^2),
 
-    the scalar spline's slope equations with the neighbours' slopes carried into
-    key `i`'s frame (natural ends drop the missing side; a clamped end reads
-    `m = omega`). A block-tridiagonal 3 x 3 solve, O(n). `omega_i = m_i` and
-    `alpha_i` is the cubic's second derivative at the key; bubbles start at zero.
-    For keys about one axis this is the optimum itself; in general it is the
-    flat (small-step) approximation of the Riemannian cubic.
+    the scalar spline's slope equations (natural ends drop the missing side; a clamped
+    end reads `m = omega`): a block-tridiagonal 3 x 3 solve, O(n). `omega_i = m_i`,
+    `alpha_i` the cubic's acceleration at the key; bubbles start at zero. For keys
+    about one axis this is the optimum itself.
     """
-    # Measured (12 walks of 10, 100, 1000 keys at 10, 60, 150, 175 degree steps,
-    # tolerance 1e-8, BlockNewton): 94 steps in all against 127 from the previous
-    # start (Catmull-Rom tangents, zero accelerations): the same 5 at 10-60 degrees,
-    # 6/7/13 against 7/13/17 at 150 and 7/13/18 against 12/19/29 at 175; J equal to
-    # 13 digits.
+    # Measured against the start before (the same slope equations with the rotations
+    # R_i = Exp(d_i) in place of J_i^-1 and R_i^T in place of J_i, which had itself
+    # taken 94 steps against 127 from Catmull-Rom tangents over the 12 walks below):
+    # - 53 walks of 20 keys at 60 degrees: the unknowns started a median 0.20 instead
+    #   of 0.74 from the solution (the solver's units, max norm) and J 0.12% instead of
+    #   3.6% above it; the solves took 5 evaluations (one 6) instead of 6-7 (43 of 53
+    #   took 6), so a vmapped chunk of them runs one step fewer.
+    # - walks of 10, 20 and 100 keys at 10-90 degrees (8 seeds each): 4 instead of 5
+    #   evaluations at 30 degrees, 5 instead of 6-7 at 60, 6-8 against 6-9 at 90
+    #   (100 keys at 90 degrees: 59 against 53 in all, the one size that took more).
+    # - the 12 walks of 10, 100 and 1000 keys at 10, 60, 150 and 175 degrees (even
+    #   intervals): the same at 10 degrees, 5 against 5-6 at 60, 7-23 against 7-24 at
+    #   150-175 (10 keys at 150 degrees: 9 against 7); 30 walks of 6 and 20 keys at
+    #   5-150 degrees, intervals 10^U(-2, 0): 655 steps against 798, all converged; two
+    #   at 150 degrees ended at other stationary points (J 15% higher and 2.4% lower).
+    # - whole fits (alternating runs in one process): 10 keys 1.08x (the same steps;
+    #   the start's coefficients), 100 keys 0.86x, 1000 keys 0.91x, 10^4 keys 0.92x,
+    #   a vmapped chunk of 53 fits of 20 keys 0.90x.
+    # With the curvature term kept (fixed-point iterations on C, as SciPy's
+    # `RotationSpline` solves for its rates) the start was further away: 0.22-0.23
+    # and 0.16%.
     times, mask, fixed = problem.times, problem.mask, problem.fixed
     n, dtype = problem.keys.shape[0], problem.keys.dtype
     h = jnp.diff(times)
     d = problem.deltas  # (n-1, 3)
-    rot = to_matrix(_exp_rv(d))  # frame i+1 -> frame i
+    s = jnp.sum(d * d, axis=-1)
+    a_j, b_j, _, _ = coefficients(s)
+    c_j = inverse_coefficient(s)
+    k = _skew(d)
+    kk = k @ k
+    eye = jnp.eye(3, dtype=dtype)
+    jac = eye - a_j[:, None, None] * k + b_j[:, None, None] * kk  # J_r(d_i)
+    jac_inv = eye + 0.5 * k + c_j[:, None, None] * kk  # J_r(d_i)^-1
     zero1 = jnp.zeros((1,), dtype)
     a = jnp.concatenate([zero1, 1.0 / h])  # 1/h_i-1 (none at the first key)
     b = jnp.concatenate([1.0 / h, zero1])  # 1/h_i (none at the last key)
-    eye = jnp.eye(3, dtype=dtype)
     zero3 = jnp.zeros((1, 3, 3), dtype)
-    rot_t = jnp.swapaxes(rot, -1, -2)
     diag = 2.0 * (a + b)[:, None, None] * eye
-    lower = a[:, None, None] * jnp.concatenate([zero3, rot_t], axis=0)
-    upper = b[:, None, None] * jnp.concatenate([rot, zero3], axis=0)
+    lower = a[:, None, None] * jnp.concatenate([zero3, jac], axis=0)
+    upper = b[:, None, None] * jnp.concatenate([jac_inv, zero3], axis=0)
     zero = jnp.zeros((1, 3), dtype)
     rhs = 3.0 * (
         a[:, None] ** 2 * jnp.concatenate([zero, d], axis=0)
@@ -1976,11 +1999,12 @@ def _flat_start(problem: _Problem) -> Array:
     upper = jnp.where(clamped[:, None, None], 0.0, upper)
     rhs = jnp.where(clamped[:, None], fixed[:, 0:3], rhs)
     m = block_thomas(diag, lower, upper, rhs)
-    ahead = jnp.einsum("nij,nj->ni", rot, m[1:])  # m_i+1 in frame i
-    alpha_right = (6.0 * d / h[:, None] - 4.0 * m[:-1] - 2.0 * ahead) / h[:, None]
-    behind = jnp.einsum("ij,i->j", rot[-1], m[-2])  # R^T m_n-2, in frame n-1
-    alpha_last = (-6.0 * d[-1] / h[-1] + 2.0 * behind + 4.0 * m[-1]) / h[-1]
-    alpha = jnp.concatenate([alpha_right, alpha_last[None]], axis=0)
+    rho = jnp.einsum("nij,nj->ni", jac_inv, m[1:])  # the right ends' rates r'(1) / h
+    alpha_left = (6.0 * d / h[:, None] - 4.0 * m[:-1] - 2.0 * rho) / h[:, None]
+    end = (-6.0 * d[-1] / h[-1] + 2.0 * m[-2] + 4.0 * rho[-1]) / h[-1]  # r''(1) / h^2
+    _, curv = body_rates(d[-1], rho[-1], jnp.zeros_like(end))
+    alpha_last = jac[-1] @ end + curv
+    alpha = jnp.concatenate([alpha_left, alpha_last[None]], axis=0)
     y0 = jnp.zeros((n, BLOCK), dtype)
     return y0.at[:, 0:3].set(m).at[:, 3:6].set(alpha)
 
