@@ -312,11 +312,13 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
 def test_careful_hessians_take_the_energys_nodes():
     """Random rotations at intervals up to 100x apart: with the 8-node Hessian
     throughout this set runs out of its 256 steps (the model fails along segments that
-    wind far). The default solver (`careful=True`) takes the energy's 12 nodes for the
-    Hessians after the first rejected or poorly predicted step, in two groups of 8
-    (equal to the 12-node Hessian to rounding), and the solve converges (35 steps), to
-    the point that Newton at every step reaches at a tighter tolerance, and lower in J
-    than where the 8-node solve stopped."""
+    wind far). The default solver (`careful=True`) takes its first Hessian at 6 nodes and
+    the energy's 12 for the Hessians after it (or after the first rejected or poorly
+    predicted step), in two groups of 6 (equal to the 12-node Hessian to rounding), and
+    the solve converges (32 steps), to the point that Newton at every step reaches at a
+    tighter tolerance. (Where the 8-node solve stopped, J was 3e-6 lower, relative, in
+    this stop's measurement and higher before the start changed: not at a stationary
+    point, and the energy is not convex here, so J is not compared.)"""
     n = N_KEYS
     times, keys = _random_rotations(1, 100)
     stuck = qs.fit_minimal_acceleration(times, keys, solver=PLAIN, throw=False)
@@ -325,8 +327,7 @@ def test_careful_hessians_take_the_energys_nodes():
     c = qs.fit_minimal_acceleration(times, keys)  # raises if not solved
     assert int(c.stats["num_steps"]) < 60
     _assert_at_newtons_limit(c, times, keys, careful=True)
-    assert float(qs.energy(c)) < float(qs.energy(stuck))
-    # the grouped 12-node Hessian is the 12-node one
+    # the grouped Hessians are the 12- and the 6-node one; careful=False's the 8-node one
     problem = m._Problem(
         jnp.asarray(times), c.keys, jnp.asarray(m._end_mask(n)), jnp.zeros((n, m.BLOCK))
     )
@@ -336,13 +337,22 @@ def test_careful_hessians_take_the_energys_nodes():
     @jit
     def hessians(y, problem):
         weight, scale = m._free_weight(problem), problem.residual_scale**2
-        direct = m._key_hessian(scale * m._segment_hessian(z, m.QUAD_ORDER), weight, problem.mask)
+        orders = (m.QUAD_ORDER, m.GROUP_ORDER, m.HESSIAN_ORDER)
+        direct = [
+            m._key_hessian(scale * m._segment_hessian(z, order), weight, problem.mask)
+            for order in orders
+        ]
         grouped = [m._newton_hessian(y, problem, jnp.array(c)) for c in (True, False)]
-        return grouped, (direct, m._newton_hessian(y, problem))
+        return [*grouped, m._newton_hessian(y, problem)], direct
 
-    (grouped, plain), want = hessians(y, problem)
-    for got, ref in [*zip(grouped, want[0], strict=True), *zip(plain, want[1], strict=True)]:
-        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+    got, want = hessians(y, problem)
+    assert (m.GROUP_ORDER, m.HESSIAN_ORDER) == (6, 8)
+    for blocks, ref_blocks in zip(got, want, strict=True):
+        for a, ref in zip(blocks, ref_blocks, strict=True):
+            np.testing.assert_allclose(a, ref, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+    # the 6-node Hessian is not the 12-node one (what the careful ones add)
+    far = float(jnp.max(jnp.abs(got[1][0] - want[0][0])) / jnp.max(jnp.abs(want[0][0])))
+    assert far > 1e-6, far
     # under vmap (its rule: the members' segments as one list), each member's own; a
     # batched flag is one decision for all, as `BlockNewton` makes it
     zb, flags = jnp.stack([z, z[::-1]]), jnp.array([False, True])
@@ -359,8 +369,8 @@ def test_careful_hessians_take_the_energys_nodes():
 def test_careful_hessians_under_vmap():
     """A vmapped batch whose first member is the careful test's hard set (out of steps
     with the 8-node Hessian) and the others ordinary walks: the members take the careful
-    Hessians together once one fails a step (`_grouped_hessians`' rule), and each ends
-    where its own fit does (measured: the hard one in the same 35 steps, J to 4e-14)."""
+    Hessians together once one needs them (`_grouped_hessians`' rule), and each ends
+    where its own fit does (measured: the hard one in 32 steps, as alone)."""
     n = N_KEYS
     times, keys = _random_rotations(1, 100)
     batch = [(times, keys)] + [walk(n, step, seed=20 + i) for i, step in enumerate((30, 60))]
@@ -681,6 +691,47 @@ def test_chunks_split_evenly_over_devices(rows, most, devices, expected):
     assert k * size >= rows and (k == 1 or (k - 1) * size < rows)  # no chunk of padding only
     if devices > 1 and k > 1:
         assert size % devices == 0
+
+
+def test_careful_flag_from_the_second_hessian_or_a_failed_step():
+    """`BlockNewton(careful=True)` calls its `hessian` with `careful` false for a solve's
+    first Hessian and true from its second on; with `careful=False` without the keyword."""
+    n, b = 4, 2
+    c = jnp.asarray(np.random.default_rng(7).normal(size=(n, b)))
+
+    def f(y):
+        d = y[1:] - y[:-1]
+        return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
+
+    flags = []
+
+    def blocks(y, _, **kw):
+        if "careful" in kw:
+            jax.debug.callback(lambda v: flags.append(bool(v)), kw["careful"], ordered=True)
+        else:
+            flags.append(None)  # traced once: called without the keyword
+        h = jax.hessian(f)(y).reshape(n, b, n, b)
+        i = jnp.arange(n)
+        zero = jnp.zeros((1, b, b))
+        lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
+        upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
+        return h[i, :, i, :], lower, upper
+
+    def solve(careful):
+        flags.clear()
+        newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, hessian=blocks, reuse=0.0, careful=careful)
+        y0 = jnp.full((n, b), 2.0)  # far enough for several Hessians
+        sol = optx.minimise(lambda y, a: (f(y), jax.grad(f)(y)), newton, y0, has_aux=True)
+        jax.effects_barrier()
+        return sol, list(flags)
+
+    sol, seen = solve(True)
+    assert int(sol.stats["num_hessians"]) >= 3
+    assert seen == [False] + [True] * (int(sol.stats["num_hessians"]) - 1), seen
+    np.testing.assert_allclose(jax.grad(f)(sol.value), 0.0, atol=1e-9)
+    plain, seen = solve(False)
+    assert None in seen and False not in seen and True not in seen
+    np.testing.assert_allclose(plain.value, sol.value, atol=1e-9)
 
 
 def test_block_newton_with_the_hessian_from_fn():

@@ -36,8 +36,9 @@ squares sum to J. Each touches the unknowns of two neighbouring keys only, so th
 Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
 minimiser), damped Newton steps on the Hessian (`_segment_hessian`: the
 Gauss-Newton part plus the curvature of the acceleration in closed form,
-`_node_alpha_hessian`; at 8 nodes, and at the energy's 12 from the first rejected or
-poorly predicted step of a solve on: `careful=True`), each an O(n) block Thomas solve,
+`_node_alpha_hessian`; a solve's first Hessian at 6 nodes, later ones, and any after
+a rejected or poorly predicted step, at the energy's 12: `careful=True`), each an O(n)
+block Thomas solve,
 in a trust region, and chord steps that keep the last Hessian and its factorisation
 while the gradient (`_segment_gradient`) contracts fast; started from the C2 curve of
 cubic rotation vectors without the curvature term (`_flat_start`, exact for keys about
@@ -103,7 +104,10 @@ N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
 BLOCK = 6 + 3 * N_BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
 QUAD_ORDER = 12  # Gauss-Legendre nodes per segment of the energy
-HESSIAN_ORDER = 8  # nodes per segment of the Hessian that Newton steps use
+HESSIAN_ORDER = 8  # nodes per segment of a `BlockNewton(careful=False)`'s Hessians
+# nodes per group of the careful Hessians (`_hessian_rules`): a solve's first Hessian is
+# one group, later ones (and any after a failed step) the energy's `QUAD_ORDER` in two
+GROUP_ORDER = 6
 
 
 def _hermite_matrix() -> np.ndarray:
@@ -663,12 +667,13 @@ def _products_of(basis: np.ndarray) -> np.ndarray:
 
 @functools.cache
 def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The quadratures of the solver's Hessians as groups of `HESSIAN_ORDER` nodes,
-    `(weights, basis, products)` stacked over 3 groups: group 0 the `HESSIAN_ORDER`-node
+    """The quadratures of the careful solver's Hessians as groups of `GROUP_ORDER` nodes,
+    `(weights, basis, products)` stacked over 3 groups: group 0 the `GROUP_ORDER`-node
     Gauss-Legendre rule; groups 1 and 2 the `QUAD_ORDER`-node rule of the energy, its
-    first `HESSIAN_ORDER` nodes and the rest, filled with nodes of weight zero. One
-    compiled Hessian of `HESSIAN_ORDER` nodes then serves both (`_group_loop`)."""
-    g, q = HESSIAN_ORDER, QUAD_ORDER
+    first `GROUP_ORDER` nodes and the rest (filled with nodes of weight zero where
+    `QUAD_ORDER < 2 GROUP_ORDER`). One compiled Hessian of `GROUP_ORDER` nodes then
+    serves both (`_group_loop`)."""
+    g, q = GROUP_ORDER, QUAD_ORDER
     x8, w8 = np.polynomial.legendre.leggauss(g)
     x12, w12 = np.polynomial.legendre.leggauss(q)
     u12, w12 = 0.5 * (x12 + 1.0), 0.5 * w12
@@ -711,8 +716,9 @@ def _segment_hessian(
     key's, dense on the right's), which themselves had been 44-47 against 60 ms
     with a dense `M_g`.
 
-    The solver's Newton steps take it at `HESSIAN_ORDER` = 8 nodes, the energy and
-    its gradient at `QUAD_ORDER` = 12: the Hessian differs from the 12-node one by
+    A `BlockNewton(careful=False)` takes it at `HESSIAN_ORDER` = 8 nodes (the default
+    solver at 6 and 12, `_newton_hessian`), the energy and
+    its gradient at `QUAD_ORDER` = 12: the 8-node Hessian differs from the 12-node one by
     4e-5 (30-degree steps) to 9e-4 (175 degrees, relative), which changes the
     result not at all (the gradient defines the optimum) and the step counts little
     (12 walks of 10-1000 keys: 91 Newton steps against 82, the same 4 at 10-60
@@ -1033,9 +1039,10 @@ def _newton_gradient(y: Array, problem: _Problem):
 def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, Array, Array]:
     """The Hessian blocks `(diag, lower, upper)` of the scaled objective (`BlockNewton.hessian`).
 
-    Per segment at `HESSIAN_ORDER` nodes (`_segment_hessian`); `careful` (traced), at the
-    energy's `QUAD_ORDER` nodes, in two groups of `HESSIAN_ORDER` (`_hessian_rules`), so
-    that one compiled Hessian serves both.
+    Per segment (`_segment_hessian`): for a `BlockNewton(careful=False)` at
+    `HESSIAN_ORDER` = 8 nodes throughout; for a careful one (`careful` traced) at
+    `GROUP_ORDER` = 6 nodes, or with `careful` true at the energy's `QUAD_ORDER` = 12 in
+    two groups of 6 (`_hessian_rules`), so that one compiled Hessian serves both.
     """
     z = problem.segment_inputs(y * problem.scale)
     if careful is False:  # (a `BlockNewton(careful=False)`): no loop, constant nodes
@@ -1047,14 +1054,14 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
 
 
 def _group_loop(z: Array, careful: Array) -> Array:
-    """`_segment_hessian` `(S, 18, 18)` of the segment inputs `z` at the 8-node rule,
-    or with `careful` at the 12-node one in two groups of 8 (`_hessian_rules`): a loop
+    """`_segment_hessian` `(S, 18, 18)` of the segment inputs `z` at the 6-node rule,
+    or with `careful` at the 12-node one in two groups of 6 (`_hessian_rules`): a loop
     over groups 0, or 1 and 2, in one piece."""
     tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
 
     def group(i, acc):
         rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
-        return acc + _segment_hessian(z, HESSIAN_ORDER, rule=rule)
+        return acc + _segment_hessian(z, GROUP_ORDER, rule=rule)
 
     zero = jnp.zeros((z.shape[0], 18, 18), z.dtype)
     return jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
@@ -1332,11 +1339,12 @@ def default_solver(dtype) -> BlockNewton:
     `BlockNewton`: damped Newton steps on the block-tridiagonal Hessian of `J`
     (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region, and chord steps that keep the last Hessian and its factorisation
-    while the gradient contracts ten-fold per step; `careful=True`: from the first
-    rejected or poorly predicted step of a solve on, its Hessians take the energy's 12
-    nodes instead of 8 (`BlockNewton`'s docstring: more of the solves with large key
-    steps beside much shorter or longer intervals converge; ordinary ones, which never
-    take it, run about as fast). Build your own to change tolerances
+    while the gradient contracts ten-fold per step; `careful=True`: a solve's first
+    Hessian takes 6 nodes, and from its second on (or from its first rejected or poorly
+    predicted step) the energy's 12, where `careful=False` takes 8 throughout
+    (`BlockNewton`'s docstring: more of the solves with large key steps beside much
+    shorter or longer intervals converge, and ordinary ones, which take one Hessian,
+    run faster). Build your own to change tolerances
     (`fit_minimal_acceleration` supplies its `hessian`), as `BlockNewton(rtol=...,
     atol=..., careful=True)` to keep the careful Hessians.
     """
@@ -1872,7 +1880,7 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -
             tol = default_solver(curve.keys.dtype).rtol
             remedy = (
                 f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, "
-                "careful=True)` (more accurate Hessians once a step fails, as the "
+                "careful=True)` (more accurate Hessians for hard solves, as the "
                 "default solver takes them) or a larger `max_steps` may converge"
             )
         return (

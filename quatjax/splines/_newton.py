@@ -184,25 +184,34 @@ class BlockNewton(optx.AbstractMinimiser):
       once rejected steps stopped evaluating one.
 
     - `careful`: with `hessian` given, call it as `hessian(y, args, careful=flag)`,
-      `flag` (traced) true from the first rejected or poorly predicted step of the
-      solve on, for a more accurate Hessian from there (under `jax.vmap` all members
-      take it once one does). The minimal-acceleration fit's default solver has it on
-      (`default_solver`); its Hessian then takes the energy's 12 nodes instead of 8, in
-      two groups of 8 (one compiled Hessian serves both). Measured against the 8-node
-      Hessian throughout, on random rotations at intervals `exp(U(0, ln s))`: 12 keys
-      at `s = 100`, 11 of 12 sets converge against 6 of 12 (some at other stationary
-      points: the energy is not convex there); 20 keys at `s = 100`, 10 of 10 (577
-      steps) against 3 of 10; 100 keys at `s = 30`, 307 steps against 752; 20-key
-      walks of 150-degree steps at intervals `10^U(-2, 0)`, 19 of 20 against 2 of 20;
-      walks of 10, 100 and 1000 keys at 10, 60, 150 and 175 degrees, 117 steps
-      against 122 (the same at 10-60 degrees, where no step fails) and `J` equal;
-      30 walks of 6 and 20 keys at 5-150 degrees and intervals `10^U(-2, 0)`, all
-      converge in 677 steps against 2756 with 8 out of steps. Ordinary fits, which
-      never take it, run about as fast (median ratios of alternating runs in one
-      process: 100 keys 1.00x, 1000 keys 1.03-1.07x, 10^4 keys 0.98x, the 1000 x 20
-      batch 1.00x, 0.94x sharded over two CPU devices; `_minimal._grouped_hessians`
-      for how). Off by default here, since a `hessian` of one's own must then accept
-      the keyword.
+      `flag` (traced) false for a solve's first Hessian and true from its second on, or
+      from its first rejected or poorly predicted step, for a more accurate Hessian from
+      there (under `jax.vmap` all members take it once one does). A solve that needs a
+      second Hessian is a hard one: ordinary solves take one and then chord steps to
+      the end. The minimal-acceleration fit's default solver has it on
+      (`default_solver`); its first Hessian then takes 6 nodes, later ones the energy's
+      12, in two groups of 6 (one compiled Hessian serves both), where `careful=False`
+      takes 8 throughout. Measured against the 8-node Hessian throughout, on random
+      rotations at intervals `exp(U(0, ln s))`: 12 keys at `s = 100`, 11 of 12 sets
+      converge against 6 of 12 (some at other stationary points: the energy is not
+      convex there); 20 keys at `s = 100`, 10 of 10 (577 steps) against 3 of 10; 100
+      keys at `s = 30`, 307 steps against 752; 20-key walks of 150-degree steps at
+      intervals `10^U(-2, 0)`, 19 of 20 against 2 of 20; 30 walks of 6 and 20 keys at
+      5-150 degrees and intervals `10^U(-2, 0)`, all converge in 677 steps against 2756
+      with 8 out of steps (with the 8-node first Hessian and the 12-node ones only after
+      a failed step, as the option was first made; the fit's start was changed since).
+      Then the 6-node first Hessian and the 12-node ones from the second on, against
+      that (the fit's default solver, from the start of `_minimal._flat_start`):
+      ordinary fits, which take one Hessian, in 0.79x the time (a vmapped chunk of 53
+      fits of 20 keys), 0.92x (1000 keys) and 0.95x (10^4 keys; median ratios of
+      alternating runs in one process), the same steps at 10-60 degrees; 12 sets of 12
+      random rotations at `s = 100` and 20 walks of 20 keys at 150 degrees and
+      `10^U(-2, 0)`, all converge in both, 2355 steps against 2386, in 0.84-0.89x the
+      time; walks of 6 and 20 keys at 5-150 degrees and `10^U(-2, 0)` plus the walks
+      of 10-1000 keys at 10-175 degrees (42 sets), 692 steps against 655 (with 387
+      Hessians against 361, each of 6 or 12 nodes against 8 or 16); with 6 nodes
+      throughout, they took 725 (and one of the 32 sets ran out of steps). Off by
+      default here, since a `hessian` of one's own must then accept the keyword.
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
@@ -282,7 +291,8 @@ class BlockNewton(optx.AbstractMinimiser):
         # flat valley at rho ~ 0.03 for 900 steps (class docstring).
         poor = accept & ~state.first_step & ~tie & (rho < 0.25)
         cautious = ~accept | poor | (state.cautious & (damping > self.initial_damping))
-        careful = state.careful | cautious
+        # and from the second Hessian on (a solve that needs more than one is a hard one)
+        careful = state.careful | cautious | (state.num_hessians > 0)
 
         def pick(new, old):
             return jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), new, old)
