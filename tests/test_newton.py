@@ -693,34 +693,43 @@ def test_chunks_split_evenly_over_devices(rows, most, devices, expected):
         assert size % devices == 0
 
 
+_TOY_SHAPE = (4, 2)  # (n, b) of `_toy_energy`
+
+
+def _toy_energy(y):
+    """A small convex energy of `y` `_TOY_SHAPE` whose Hessian is block tridiagonal."""
+    c = jnp.asarray(np.random.default_rng(7).normal(size=_TOY_SHAPE))
+    d = y[1:] - y[:-1]
+    return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
+
+
+def _toy_blocks(y, _=None):
+    """`_toy_energy`'s Hessian as `(diag, lower, upper)`."""
+    n, b = _TOY_SHAPE
+    h = jax.hessian(_toy_energy)(y).reshape(n, b, n, b)
+    i = jnp.arange(n)
+    zero = jnp.zeros((1, b, b))
+    lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
+    upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
+    return h[i, :, i, :], lower, upper
+
+
 def test_careful_flag_from_the_second_hessian_or_a_failed_step():
     """`BlockNewton(careful=True)` calls its `hessian` with `careful` false for a solve's
     first Hessian and true from its second on; with `careful=False` without the keyword."""
-    n, b = 4, 2
-    c = jnp.asarray(np.random.default_rng(7).normal(size=(n, b)))
+    f, flags = _toy_energy, []
 
-    def f(y):
-        d = y[1:] - y[:-1]
-        return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
-
-    flags = []
-
-    def blocks(y, _, **kw):
+    def blocks(y, args, **kw):
         if "careful" in kw:
             jax.debug.callback(lambda v: flags.append(bool(v)), kw["careful"], ordered=True)
         else:
             flags.append(None)  # traced once: called without the keyword
-        h = jax.hessian(f)(y).reshape(n, b, n, b)
-        i = jnp.arange(n)
-        zero = jnp.zeros((1, b, b))
-        lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
-        upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
-        return h[i, :, i, :], lower, upper
+        return _toy_blocks(y, args)
 
     def solve(careful):
         flags.clear()
         newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, hessian=blocks, reuse=0.0, careful=careful)
-        y0 = jnp.full((n, b), 2.0)  # far enough for several Hessians
+        y0 = jnp.full(_TOY_SHAPE, 2.0)  # far enough for several Hessians
         sol = optx.minimise(lambda y, a: (f(y), jax.grad(f)(y)), newton, y0, has_aux=True)
         jax.effects_barrier()
         return sol, list(flags)
@@ -737,22 +746,8 @@ def test_careful_flag_from_the_second_hessian_or_a_failed_step():
 def test_block_newton_with_the_hessian_from_fn():
     """Both protocols on a small convex problem: `fn` gives the Hessian (Newton at every
     step), or `hessian=` gives it apart (chord steps); the same minimum."""
-    n, b = 4, 2
-    c = jnp.asarray(np.random.default_rng(7).normal(size=(n, b)))
-
-    def f(y):
-        d = y[1:] - y[:-1]
-        return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
-
-    def blocks(y, _):
-        h = jax.hessian(f)(y).reshape(n, b, n, b)
-        i = jnp.arange(n)
-        zero = jnp.zeros((1, b, b))
-        lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
-        upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
-        return h[i, :, i, :], lower, upper
-
-    y0 = jnp.zeros((n, b))
+    f, blocks = _toy_energy, _toy_blocks
+    y0 = jnp.zeros(_TOY_SHAPE)
     plain = optx.minimise(
         lambda y, a: (f(y), (jax.grad(f)(y), blocks(y, a))),
         qs.BlockNewton(rtol=1e-10, atol=1e-10),
