@@ -47,7 +47,7 @@ def test_coaxial_warm_start_is_the_optimum(clamped):
     if clamped:
         fixed[0, 0:3], fixed[-1, 0:3] = ends["start_velocity"], ends["end_velocity"]
     problem = m._Problem(jnp.asarray(Z_TIMES), keys, jnp.asarray(mask), jnp.asarray(fixed))
-    y0 = m._flat_start(problem)
+    y0 = m._warm_start(problem)
     spline = CubicSpline(Z_TIMES, Z_ANGLES, bc_type=((1, 1.0), (1, 1.5)) if clamped else "natural")
     np.testing.assert_allclose(y0[:, 2], spline(Z_TIMES, 1), atol=1e-13)
     np.testing.assert_allclose(y0[:, 5], spline(Z_TIMES, 2), atol=1e-12)

@@ -221,7 +221,7 @@ def test_solver_units_condition_the_hessian_whatever_the_intervals():
     keys = qs._curve.unflip(jnp.asarray(walk(n, 5, seed=3)[1]))
     mask = m._end_mask(n)
     problem = m._Problem(times, keys, jnp.asarray(mask), jnp.zeros((n, m.BLOCK)))
-    y = m._flat_start(problem) / problem.scale
+    y = m._warm_start(problem) / problem.scale
     free = ~mask.reshape(-1)
     hess = _dense_blocks(m._newton_hessian(y, problem))[np.ix_(free, free)]
     assert np.linalg.cond(hess) < 1e6, np.linalg.cond(hess)

@@ -44,7 +44,7 @@ def _inverse(m: Array) -> Array:
     With rows `m_0, m_1, m_2`, the inverse has the columns `m_1 x m_2`, `m_2 x m_0`,
     `m_0 x m_1` over `det = m_0 . (m_1 x m_2)`: a few fused products where the
     LAPACK call is a factorisation and four triangular solves (the 3 x 3 warm start
-    of the spline fit, `_minimal._flat_start`: ~20 -> 8-13 ms at 10^4 keys). No
+    of the spline fit, `_minimal._warm_start`: ~20 -> 8-13 ms at 10^4 keys). No
     pivoting: meant for the well-conditioned pivots of diagonally dominant systems.
     """
     if m.shape[-1] != 3:

@@ -41,7 +41,7 @@ a rejected or poorly predicted step, at the energy's 12: `careful=True`), each a
 block Thomas solve,
 in a trust region, and chord steps that keep the last Hessian and its factorisation
 while the gradient (`_segment_gradient`) contracts fast; started from the C2 curve of
-cubic rotation vectors without the curvature term (`_flat_start`, exact for keys about
+cubic rotation vectors without the curvature term (`_warm_start`, exact for keys about
 one axis) and working on
 unknowns scaled to the key intervals (`_Problem.scale`). Any optimistix least-squares
 solver, minimiser or root finder (or a jaxopt solver) can be passed instead.
@@ -674,12 +674,12 @@ def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     `QUAD_ORDER < 2 GROUP_ORDER`). One compiled Hessian of `GROUP_ORDER` nodes then
     serves both (`_group_loop`)."""
     g, q = GROUP_ORDER, QUAD_ORDER
-    x8, w8 = np.polynomial.legendre.leggauss(g)
+    xg, wg = np.polynomial.legendre.leggauss(g)
     x12, w12 = np.polynomial.legendre.leggauss(q)
     u12, w12 = 0.5 * (x12 + 1.0), 0.5 * w12
     pad = 2 * g - q
     groups = [
-        (0.5 * (x8 + 1.0), 0.5 * w8),
+        (0.5 * (xg + 1.0), 0.5 * wg),
         (u12[:g], w12[:g]),
         (np.concatenate([u12[g:], np.full(pad, 0.5)]), np.concatenate([w12[g:], np.zeros(pad)])),
     ]
@@ -914,20 +914,19 @@ def _unknown_scale(times: Array) -> Array:
     Measured against the previous units (`omega hbar`, `alpha hbar^2`, `hbar` the mean
     interval beside a key, bubbles as they are; the same at even intervals): 12 keys
     with intervals from 1.5 ms to 10 s and 5-degree steps, Hessian condition 1.3e4
-    against 2e15 at the flat start; over 30 key sets (6 and 20 keys, 5-175 degree
-    steps) per spread of the intervals, `10^U(-0.5, 0)`: 203 steps against 216,
-    `10^U(-1, 0)`: 291 against 312 (one to two fewer at 5-30 degrees), `10^U(-1.5,
-    0)` and `10^U(-2, 0)`: 1032 and 2909 against 1048 and 2860, with the same 2 and
-    9 sets not converged in 256 steps (the 2 converge since `BlockNewton` stops at
-    the energy's rounding; large steps beside much longer intervals, where segments
-    wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses the gradient's
-    by up to a third: Newton then converges linearly; a 12-node Hessian converged all
-    but one, in 462 and 1327 steps, but made fits of 100 and 1000 keys and the 1000 x
-    20 batch 14-37% slower); 12 walks of 10-1000 keys at 10-175 degrees 113 steps
-    either way, 43 Hessians against 39; 1000 vmapped fits of 20 keys at 60 degrees
-    6.07 evaluations and 1.00 Hessians each on average against 6.41 and 1.05. J equal
-    to 1e-15.
-    (Before any units: optimistix's Levenberg-Marquardt took 20-88 steps for the
+    against 2e15 at the warm start (then the flat cubic spline); over 30 key sets (6 and
+    20 keys, 5-175 degree steps) per spread of the intervals, `10^U(-0.5, 0)`: 203 steps
+    against 216, `10^U(-1, 0)`: 291 against 312 (one to two fewer at 5-30 degrees),
+    `10^U(-1.5, 0)` and `10^U(-2, 0)`: 1032 and 2909 against 1048 and 2860, with the
+    same 2 and 9 sets not converged in 256 steps (the 2 converge since `BlockNewton`
+    stops at the energy's rounding; large steps beside much longer intervals, where
+    segments wind past `|r| = 2 pi` and the 8-node Hessian's curvature misses the
+    gradient's by up to a third: Newton then converges linearly; a 12-node Hessian
+    converged all but one, in 462 and 1327 steps, but made fits of 100 and 1000 keys and
+    the 1000 x 20 batch 14-37% slower); 12 walks of 10-1000 keys at 10-175 degrees 113
+    steps either way, 43 Hessians against 39; 1000 vmapped fits of 20 keys at 60 degrees
+    6.07 evaluations and 1.00 Hessians each on average against 6.41 and 1.05. J equal to
+    1e-15. (Before any units: optimistix's Levenberg-Marquardt took 20-88 steps for the
     same keys at times in s/120, s/30, s and 30 s, the fewest at seconds.)
     """
     h = jnp.diff(times)
@@ -1356,7 +1355,7 @@ def default_solver(dtype) -> BlockNewton:
     #   7-11 at 10-60 degrees, 116-175 at 175, where Gauss-Newton converges
     #   linearly (rate ~0.7: the curvature term it drops is large).
     # - BlockNewton: 127, 5 at 10-60 degrees, 12-29 at 175; J equal to 13 digits.
-    # - BlockNewton from `_flat_start` (the numbers above started from Catmull-Rom
+    # - BlockNewton from the flat cubic spline (the numbers above started from Catmull-Rom
     #   tangents) and stopping on the Newton step: 82, 4 at 10-60 degrees, 7-17 at
     #   175; J equal to 13 digits.
     # - with the Hessian at 8 nodes: 91 (the same 4 at 10-60 degrees); with chord
@@ -1918,7 +1917,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
     fixed = jnp.where(mask, fixed, 0.0)
     problem = _Problem(times, keys, mask, fixed)
 
-    y0 = problem.effective(_flat_start(problem))
+    y0 = problem.effective(_warm_start(problem))
 
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
@@ -1937,7 +1936,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
     )
 
 
-def _flat_start(problem: _Problem) -> Array:
+def _warm_start(problem: _Problem) -> Array:
     """Warm start: the C2 curve of cubic rotation vectors, without the curvature term.
 
     With `d_i = Log(q_i^-1 q_i+1)` and `J_i = J_r(d_i)`, segment `i` as `q_i Exp(r(u))`

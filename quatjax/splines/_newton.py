@@ -201,7 +201,7 @@ class BlockNewton(optx.AbstractMinimiser):
       with 8 out of steps (with the 8-node first Hessian and the 12-node ones only after
       a failed step, as the option was first made; the fit's start was changed since).
       Then the 6-node first Hessian and the 12-node ones from the second on, against
-      that (the fit's default solver, from the start of `_minimal._flat_start`):
+      that (the fit's default solver, from the start of `_minimal._warm_start`):
       ordinary fits, which take one Hessian, in 0.79x the time (a vmapped chunk of 53
       fits of 20 keys), 0.92x (1000 keys) and 0.95x (10^4 keys; median ratios of
       alternating runs in one process), the same steps at 10-60 degrees; 12 sets of 12
