@@ -555,6 +555,14 @@ def _velocity_curvature(r: Array, lam: Array, coef: tuple[Array, ...]) -> Array:
     return out + 2.0 * (b[:, None, None] * ll) * jnp.eye(3, dtype=r.dtype)
 
 
+def _inverse_right_jacobian(delta: Array) -> Array:
+    """`J_r(delta)^-1 = I + K / 2 + c(s) K^2` `(..., 3, 3)`, `K = [delta]x`, `s = |delta|^2`
+    (`_so3.right_jacobian_solve` as a matrix)."""
+    k = _skew(delta)
+    c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[..., None, None]
+    return jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
+
+
 def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, tuple[Array, ...]]:
     """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
 
@@ -565,9 +573,7 @@ def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, tuple[Arr
     `(delta, omega_1, alpha_1)` took 0.9 s of the fit's compilation; the `delta`
     columns serve only `_segment_jacobian`.)
     """
-    k = _skew(delta)
-    c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[:, None, None]
-    d = jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
+    d = _inverse_right_jacobian(delta)
     a_v, coef = _velocity_terms(delta, rdot1)
     zero = jnp.zeros_like(d)
     top = jnp.concatenate([d, zero], axis=-1)
@@ -1979,14 +1985,11 @@ def _warm_start(problem: _Problem) -> Array:
     n, dtype = problem.keys.shape[0], problem.keys.dtype
     h = jnp.diff(times)
     d = problem.deltas  # (n-1, 3)
-    s = jnp.sum(d * d, axis=-1)
-    a_j, b_j, _, _ = coefficients(s)
-    c_j = inverse_coefficient(s)
+    a_j, b_j, _, _ = coefficients(jnp.sum(d * d, axis=-1))
     k = _skew(d)
-    kk = k @ k
     eye = jnp.eye(3, dtype=dtype)
-    jac = eye - a_j[:, None, None] * k + b_j[:, None, None] * kk  # J_r(d_i)
-    jac_inv = eye + 0.5 * k + c_j[:, None, None] * kk  # J_r(d_i)^-1
+    jac = eye - a_j[:, None, None] * k + b_j[:, None, None] * (k @ k)  # J_r(d_i)
+    jac_inv = _inverse_right_jacobian(d)
     zero1 = jnp.zeros((1,), dtype)
     a = jnp.concatenate([zero1, 1.0 / h])  # 1/h_i-1 (none at the first key)
     b = jnp.concatenate([1.0 / h, zero1])  # 1/h_i (none at the last key)
@@ -2009,8 +2012,7 @@ def _warm_start(problem: _Problem) -> Array:
     rho = jnp.einsum("nij,nj->ni", jac_inv, m[1:])  # the right ends' rates r'(1) / h
     alpha_left = (6.0 * d / h[:, None] - 4.0 * m[:-1] - 2.0 * rho) / h[:, None]
     end = (-6.0 * d[-1] / h[-1] + 2.0 * m[-2] + 4.0 * rho[-1]) / h[-1]  # r''(1) / h^2
-    _, curv = body_rates(d[-1], rho[-1], jnp.zeros_like(end))
-    alpha_last = jac[-1] @ end + curv
+    _, alpha_last = body_rates(d[-1], rho[-1], end)  # J_r(d) r''(1) / h^2 + C
     alpha = jnp.concatenate([alpha_left, alpha_last[None]], axis=0)
     y0 = jnp.zeros((n, BLOCK), dtype)
     return y0.at[:, 0:3].set(m).at[:, 3:6].set(alpha)
