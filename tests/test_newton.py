@@ -316,9 +316,9 @@ def test_careful_hessians_take_the_energys_nodes():
     the energy's 12 for the Hessians after it (or after the first rejected or poorly
     predicted step), in two groups of 6 (equal to the 12-node Hessian to rounding), and
     the solve converges (32 steps), to the point that Newton at every step reaches at a
-    tighter tolerance. (Where the 8-node solve stopped, J was 3e-6 lower, relative, in
-    this stop's measurement and higher before the start changed: not at a stationary
-    point, and the energy is not convex here, so J is not compared.)"""
+    tighter tolerance. (Where the 8-node solve stops, J is 3e-6 lower, relative; it was
+    higher from the warm start before `_warm_start`'s: not at a stationary point, and
+    the energy is not convex here, so J is not compared.)"""
     n = N_KEYS
     times, keys = _random_rotations(1, 100)
     stuck = qs.fit_minimal_acceleration(times, keys, solver=PLAIN, throw=False)
@@ -714,7 +714,7 @@ def _toy_blocks(y, _=None):
     return h[i, :, i, :], lower, upper
 
 
-def test_careful_flag_from_the_second_hessian_or_a_failed_step():
+def test_careful_flag_from_the_second_hessian_on():
     """`BlockNewton(careful=True)` calls its `hessian` with `careful` false for a solve's
     first Hessian and true from its second on; with `careful=False` without the keyword."""
     f, flags = _toy_energy, []
