@@ -17,7 +17,7 @@ from quatjax import splines as qs
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import block_thomas
 from quatjax.splines._classic import _key_tangents
-from quatjax.splines._newton import _step_model_change, block_matvec
+from quatjax.splines._newton import _step_model_change, block_matvec, minimise_members
 from quatjax.splines._so3 import coefficient_table, coefficients
 
 from .helpers import jit_with_options as jit
@@ -696,17 +696,19 @@ def test_chunks_split_evenly_over_devices(rows, most, devices, expected):
 _TOY_SHAPE = (4, 2)  # (n, b) of `_toy_energy`
 
 
-def _toy_energy(y):
-    """A small convex energy of `y` `_TOY_SHAPE` whose Hessian is block tridiagonal."""
-    c = jnp.asarray(np.random.default_rng(7).normal(size=_TOY_SHAPE))
+def _toy_energy(y, c=None):
+    """A small convex energy of `y` `_TOY_SHAPE` whose Hessian is block tridiagonal,
+    least near `c` (by default a fixed random one)."""
+    if c is None:
+        c = jnp.asarray(np.random.default_rng(7).normal(size=_TOY_SHAPE))
     d = y[1:] - y[:-1]
     return jnp.sum((y - c) ** 2) + 0.5 * jnp.sum(d**4) + 0.1 * jnp.sum(y**4)
 
 
-def _toy_blocks(y, _=None):
+def _toy_blocks(y, c=None):
     """`_toy_energy`'s Hessian as `(diag, lower, upper)`."""
     n, b = _TOY_SHAPE
-    h = jax.hessian(_toy_energy)(y).reshape(n, b, n, b)
+    h = jax.hessian(_toy_energy)(y, c).reshape(n, b, n, b)
     i = jnp.arange(n)
     zero = jnp.zeros((1, b, b))
     lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
@@ -764,3 +766,47 @@ def test_block_newton_with_the_hessian_from_fn():
     )
     assert int(chord.stats["num_hessians"]) < int(chord.stats["num_steps"])
     np.testing.assert_allclose(chord.value, plain.value, atol=1e-8)
+
+
+@pytest.mark.parametrize("protocol", ["hessian field", "hessian from fn"])
+def test_minimise_members_equals_vmapped_optimistix(protocol):
+    """`minimise_members` (one loop over a batch's members, as the fit's batching rule
+    runs it) gives what `jax.vmap` of `optimistix.minimise` gives, to the bit: values,
+    results and stats, with members that converge in different numbers of steps, one
+    that runs out of steps and one whose start is not finite."""
+    rng = np.random.default_rng(11)
+    c = jnp.asarray(rng.normal(size=(4, *_TOY_SHAPE)))
+    y0 = jnp.stack([jnp.full(_TOY_SHAPE, s) for s in (0.0, 40.0, 1e3, 0.0)])
+    y0 = y0.at[3, 1, 0].set(jnp.nan)
+    if protocol == "hessian field":
+        newton = qs.BlockNewton(rtol=1e-10, atol=1e-10, hessian=_toy_blocks)
+
+        def fn(y, c):
+            return _toy_energy(y, c), jax.grad(_toy_energy)(y, c)
+    else:
+        newton = qs.BlockNewton(rtol=1e-10, atol=1e-10)
+
+        def fn(y, c):
+            return _toy_energy(y, c), (jax.grad(_toy_energy)(y, c), _toy_blocks(y, c))
+
+    max_steps = 20
+
+    def one(y0, c):
+        sol = optx.minimise(fn, newton, y0, c, has_aux=True, max_steps=max_steps, throw=False)
+        return sol.value, sol.result, sol.stats
+
+    want_y, want_result, want_stats = jax.jit(jax.vmap(one))(y0, c)
+    got_y, got_result, got_stats = jax.jit(
+        lambda y0, c: minimise_members(fn, newton, y0, c, max_steps)
+    )(y0, c)
+    steps = np.asarray(want_stats["num_steps"])
+    assert steps[0] < steps[1] < steps[2] == max_steps and steps[3] == 0, steps
+    results = [optx.RESULTS.successful, optx.RESULTS.successful]
+    results += [optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.nonfinite]
+    want = np.asarray([r._value for r in results])
+    np.testing.assert_array_equal(want_result._value, want)
+    np.testing.assert_array_equal(got_result._value, want)
+    np.testing.assert_array_equal(got_y, want_y)
+    assert set(got_stats) == set(want_stats), (got_stats, want_stats)
+    for name, value in want_stats.items():
+        np.testing.assert_array_equal(got_stats[name], value, err_msg=name)

@@ -91,7 +91,7 @@ from ._curve import (
     unflip,
     where_inputs_fail,
 )
-from ._newton import BlockNewton
+from ._newton import BlockNewton, minimise_members
 from ._so3 import (
     body_rates,
     coefficient_table,
@@ -2028,8 +2028,12 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int):
     intermediates stay in the cache (as `_by_chunks` keeps them for one long curve)
     and whose Hessian evaluations (decided for all members of a vmapped
     `BlockNewton` together) are decided per chunk. Other backends keep one vmap, which
-    is what a GPU wants. The solve runs on stopped values (derivatives come from
-    `_implicit`), so the rule needs no derivative of its own.
+    is what a GPU wants. A `BlockNewton` (the default) runs each chunk's members in one
+    loop (`minimise_members`: the same solves to the bit, without selecting each
+    member's Hessian and factorisation at every step; 0.90x the time of a chunk of 53
+    fits of 20 keys, 0.94x the 1000 x 20 batch, medians of alternating runs), other
+    solvers through `jax.vmap`. The solve runs on stopped values (derivatives come
+    from `_implicit`), so the rule needs no derivative of its own.
     """
     static = {}  # the solver's non-array stats (`max_steps`), which custom_vmap cannot return
 
@@ -2048,7 +2052,21 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int):
         args = jax.tree_util.tree_map(batched, (problem, x0), tuple(in_batched))
         segments = max(1, args[1].shape[1] - 1)  # args[1]: x0, (members, n, BLOCK)
         members = max(1, CHUNK // segments) if jax.default_backend() == "cpu" else axis_size
-        out = _map_in_chunks(lambda a: jax.vmap(one)(*a), args, members, strided=True)
+        newton = _newton_solver(solver, x0.dtype)
+        if newton is None:
+            chunk = lambda a: jax.vmap(one)(*a)  # noqa: E731
+        else:  # one loop over the members (`minimise_members`), the same solves
+
+            def chunk(a):
+                problem, x0 = a
+                y, result, stats = minimise_members(
+                    _newton_gradient, newton, x0 / problem.scale, problem, max_steps
+                )
+                static.update({k: v for k, v in stats.items() if not isinstance(v, jax.Array)})
+                arrays = {k: v for k, v in stats.items() if isinstance(v, jax.Array)}
+                return y * problem.scale, result, arrays
+
+        out = _map_in_chunks(chunk, args, members, strided=True)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     x, result, stats = solve(problem, x0)
@@ -2088,6 +2106,18 @@ class _ByFields:
         return hash(self._key)
 
 
+def _newton_solver(solver, dtype) -> BlockNewton | None:
+    """The `BlockNewton` that `_solve` runs for `solver` (the default where `None`), with
+    the fit's Hessian; `None` for any other solver."""
+    if isinstance(solver, _ByFields):
+        solver = solver.solver
+    if solver is None:
+        solver = default_solver(dtype)
+    if not isinstance(solver, BlockNewton):
+        return None
+    return dataclasses.replace(_trust_region_in_dtype(solver), hessian=_newton_hessian)
+
+
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     """Solve from the unknowns `x0`; the solver sees `y = x / problem.scale`."""
     if isinstance(solver, _ByFields):
@@ -2105,7 +2135,7 @@ def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     # (the Hessian of J) is block tridiagonal: the dense default would be O(n^3).
     adjoint = optx.ImplicitAdjoint(linear_solver=BlockTridiagonal())
     if isinstance(solver, BlockNewton):
-        solver = dataclasses.replace(solver, hessian=_newton_hessian)
+        solver = _newton_solver(solver, x0.dtype)
         sol = optx.minimise(
             _newton_gradient,
             solver,

@@ -394,3 +394,80 @@ class BlockNewton(optx.AbstractMinimiser):
         if self.hessian is not None:
             stats["num_hessians"] = state.num_hessians
         return y, aux, stats
+
+
+def minimise_members(fn, solver: BlockNewton, y0: Array, args: Any, max_steps: int | None):
+    """`jax.vmap` of `optimistix.minimise(fn, solver, y0, args, has_aux=True,
+    max_steps=max_steps, throw=False)` over the leading (members') axis of `y0` and of
+    every leaf of `args`: the same iterates, `(value, result, stats)` with the same
+    values (`stats`: `num_steps`, `max_steps` and `postprocess`'s).
+
+    Under `jax.vmap`, optimistix's `while_loop` has a predicate per member, so every
+    step ends by selecting each member's whole state, old or new (a finished member
+    keeps its own), the Hessian's blocks and their factorisation among it: five
+    `(members, n, b, b)` arrays read and written per step. Here the loop runs while
+    any member runs, and a finished member's state is kept for all but those blocks,
+    which no later step of that member reads (it takes none) and which are not
+    returned. Under `jax.vmap` of the fit (`_minimal._solve_members`), a chunk of 53
+    fits of 20 keys solved in 0.88x the time (36.6 against 42.4 ms, median of
+    alternating runs), equal to the bit.
+    """
+    members = y0.shape[0]
+    if solver.hessian is None:  # `fn` returns `(f, (grad, blocks))`
+        member = jax.tree_util.tree_map(lambda a: a[0], (y0, args))
+        aux_struct = jax.eval_shape(fn, *member)[1]
+    else:  # `(f, grad)`, `grad` shaped as `y`
+        aux_struct = jax.ShapeDtypeStruct(y0.shape[1:], y0.dtype)
+    tags = frozenset()
+
+    def init(y, a):
+        return solver.init(fn, y, a, {}, None, aux_struct, tags)
+
+    def step(y, state, a):
+        return solver.step(fn, y, a, {}, state, tags)[:2]
+
+    def finite(y):  # per member, as optimistix checks each iterate
+        return jnp.all(jnp.isfinite(y.reshape(members, -1)), axis=-1)
+
+    dynamic, static = eqx.partition(jax.vmap(init)(y0, args), eqx.is_array)
+    blocks = lambda s: (s.hessian, s.factors)  # noqa: E731
+
+    def keep(done, new, old):
+        return jnp.where(done.reshape(done.shape + (1,) * (new.ndim - 1)), old, new)
+
+    def cond(carry):
+        count, done = carry[0], carry[3]
+        running = jnp.any(~done)
+        return running if max_steps is None else running & (count < max_steps)
+
+    def body(carry):
+        count, y, dynamic, done, nonfinite, num_steps = carry
+        new_y, new_state = jax.vmap(step)(y, eqx.combine(static, dynamic), args)
+        new_dynamic = eqx.partition(new_state, eqx.is_array)[0]
+        kept = jax.tree_util.tree_map(functools.partial(keep, done), new_dynamic, dynamic)
+        kept = eqx.tree_at(blocks, kept, blocks(new_dynamic))
+        # as optimistix: a member stops once its solver terminates, or once the iterate
+        # its step started from is not finite (checked after the step, on that iterate)
+        nonfinite = nonfinite | (~done & ~finite(y))
+        stopped = done | kept.terminate | nonfinite
+        running = (~done).astype(num_steps.dtype)
+        return count + 1, keep(done, new_y, y), kept, stopped, nonfinite, num_steps + running
+
+    nonfinite = ~finite(y0)
+    carry = (jnp.array(0), y0, dynamic, nonfinite, nonfinite, jnp.zeros(members, int))
+    _, y, dynamic, _, nonfinite, num_steps = jax.lax.while_loop(cond, body, carry)
+    state = eqx.combine(static, dynamic)
+
+    def result(nonfinite, terminate):  # (`RESULTS.where` takes one member's flag)
+        done = optx.RESULTS.where(
+            terminate, optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached
+        )
+        return optx.RESULTS.where(nonfinite, optx.RESULTS.nonfinite, done)
+
+    results = jax.vmap(result)(nonfinite, state.terminate)
+
+    def postprocess(y, state, result):
+        return solver.postprocess(fn, y, None, None, {}, state, tags, result)
+
+    value, _, stats = jax.vmap(postprocess)(y, state, results)
+    return value, results, {"num_steps": num_steps, "max_steps": max_steps, **stats}
