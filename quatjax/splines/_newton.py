@@ -427,7 +427,7 @@ def minimise_members(fn, solver: BlockNewton, y0: Array, args: Any, max_steps: i
         return solver.step(fn, y, a, {}, state, tags)[:2]
 
     def finite(y):  # per member, as optimistix checks each iterate
-        return jnp.all(jnp.isfinite(y.reshape(members, -1)), axis=-1)
+        return jnp.all(jnp.isfinite(y), axis=tuple(range(1, y.ndim)))
 
     dynamic, static = eqx.partition(jax.vmap(init)(y0, args), eqx.is_array)
     blocks = lambda s: (s.hessian, s.factors)  # noqa: E731
