@@ -409,8 +409,9 @@ def minimise_members(fn, solver: BlockNewton, y0: Array, args: Any, max_steps: i
     any member runs, and a finished member's state is kept for all but those blocks,
     which no later step of that member reads (it takes none) and which are not
     returned. Under `jax.vmap` of the fit (`_minimal._solve_members`), a chunk of 53
-    fits of 20 keys solved in 0.88x the time (36.6 against 42.4 ms, median of
-    alternating runs), equal to the bit.
+    fits of 20 keys solved in 0.88-0.90x the time (36.6 against 42.4 ms and 34.7
+    against 37.8 ms in two sets of alternating runs) and the 1000 x 20 batch in 0.94x
+    (0.87 against 0.94 s), equal to the bit.
     """
     members = y0.shape[0]
     if solver.hessian is None:  # `fn` returns `(f, (grad, blocks))`
