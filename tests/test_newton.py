@@ -15,9 +15,14 @@ from scipy.spatial.transform import Rotation
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
-from quatjax.splines._banded import block_thomas
+from quatjax.splines._banded import block_factor, block_solve, block_thomas
 from quatjax.splines._classic import _key_tangents
-from quatjax.splines._newton import _step_model_change, block_matvec, minimise_members
+from quatjax.splines._newton import (
+    _relaxed,
+    _step_model_change,
+    block_matvec,
+    minimise_members,
+)
 from quatjax.splines._so3 import coefficient_table, coefficients
 
 from .helpers import jit_with_options as jit
@@ -285,8 +290,9 @@ def test_damping_after_a_rejection_follows_nielsen():
     """120-degree steps beside intervals up to 100x longer: a well-predicted step
     divided the damping by 100 and the nearly undamped step after it was rejected,
     over and over, until the solve ran out of its 256 steps. With Nielsen's update
-    after a rejection it converges (66 steps; the default, with its careful Hessians,
-    30), to the point that Newton at every step reaches at a tighter tolerance."""
+    after a rejection it converges (66 steps; the default, with its careful Hessians and
+    relaxed chord steps, 25), to the point that Newton at every step reaches at a
+    tighter tolerance."""
     n = N_KEYS
     keys = walk(n, 120, seed=1)[1]
     dt = 10.0 ** np.random.default_rng(101).uniform(-2, 0, n - 1)
@@ -810,3 +816,56 @@ def test_minimise_members_equals_vmapped_optimistix(protocol):
     assert set(got_stats) == set(want_stats), (got_stats, want_stats)
     for name, value in want_stats.items():
         np.testing.assert_array_equal(got_stats[name], value, err_msg=name)
+
+
+def test_relaxed_chord_step_solves_its_right_hand_side():
+    """`_relaxed` (Anderson's depth 1 on chord steps): the step it returns solves the kept
+    factorisation for the right-hand side it returns, `(H + lambda I) step = -rhs`, and
+    `_step_model_change` with that right-hand side is the quadratic model's change
+    `grad . step + step . H step / 2`; without a chord (a new factorisation), the plain
+    solve."""
+    rng = np.random.default_rng(5)
+    h = _toy_blocks(jnp.asarray(rng.normal(size=_TOY_SHAPE)))
+    damping = 0.3
+    shifted = (h[0] + damping * jnp.eye(_TOY_SHAPE[1]), h[1], h[2])
+    factors = block_factor(*shifted)
+
+    def solve(r):  # -(H + lambda I)^-1 r
+        return -block_solve(factors, h[1], r)
+
+    g_prev, g, r_prev = (jnp.asarray(rng.normal(size=_TOY_SHAPE)) for _ in range(3))
+    state = type("State", (), {})()  # a stand-in with the fields `_relaxed` reads
+    state.raw, state.rhs, state.grad = solve(g_prev), r_prev, g_prev
+    state.first_step = jnp.array(False)
+    raw, diff = solve(g), solve(r_prev)
+    step, rhs = _relaxed(raw, g, diff, state, jnp.array(True))
+    assert float(jnp.max(jnp.abs(step - raw))) > 1e-3  # relaxed
+    np.testing.assert_allclose(block_matvec(shifted, step), -rhs, atol=1e-12)
+    model = jnp.sum(g * step) + 0.5 * jnp.sum(step * block_matvec(h, step))
+    np.testing.assert_allclose(_step_model_change(g, step, damping, rhs), model, rtol=1e-12)
+    np.testing.assert_allclose(
+        _step_model_change(g, raw, damping), _step_model_change(g, raw, damping, g), rtol=1e-12
+    )
+    plain = _relaxed(raw, g, diff, state, jnp.array(False))
+    np.testing.assert_array_equal(plain[0], raw)
+    np.testing.assert_array_equal(plain[1], g)
+
+
+def test_relaxed_chord_steps_reach_the_same_curve():
+    """The default solver relaxes its chord steps (`relax=True`): on a walk of 150-degree
+    steps it takes fewer steps than without (7 against 8, measured) and ends where Newton
+    at every step does; on the small convex problem both reach its minimum."""
+    assert qs.default_solver(jnp.float64).relax
+    times, keys = walk(N_KEYS, 150, seed=12)
+    relaxed = qs.fit_minimal_acceleration(times, keys)
+    plain = qs.fit_minimal_acceleration(
+        times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)
+    )
+    assert int(relaxed.stats["num_steps"]) < int(plain.stats["num_steps"])
+    _assert_at_newtons_limit(relaxed, times, keys, careful=True)
+    f = _toy_energy
+    for relax in (False, True):
+        newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, hessian=_toy_blocks, relax=relax)
+        y0 = jnp.full(_TOY_SHAPE, 2.0)
+        sol = optx.minimise(lambda y, a: (f(y), jax.grad(f)(y)), newton, y0, has_aux=True)
+        np.testing.assert_allclose(jax.grad(f)(sol.value), 0.0, atol=1e-9)

@@ -1349,9 +1349,11 @@ def default_solver(dtype) -> BlockNewton:
     predicted step) the energy's 12, where `careful=False` takes 8 throughout
     (`BlockNewton`'s docstring: more of the solves with large key steps beside much
     shorter or longer intervals converge, and ordinary ones, which take one Hessian,
-    run faster). Build your own to change tolerances
-    (`fit_minimal_acceleration` supplies its `hessian`), as `BlockNewton(rtol=...,
-    atol=..., careful=True)` to keep the careful Hessians.
+    run faster); `relax=True`: its chord steps accelerated by Anderson's method of depth
+    1 (`BlockNewton`'s docstring: fewer steps for the slower solves, one more of 32 hard
+    sets converged). Build your own to change tolerances (`fit_minimal_acceleration`
+    supplies its `hessian`), as `BlockNewton(rtol=..., atol=..., careful=True,
+    relax=True)` to keep the rest of the default.
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
     # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
@@ -1376,7 +1378,7 @@ def default_solver(dtype) -> BlockNewton:
     # Tolerances on the step and the energy change: J converges quadratically, and
     # at 1e-8 it is at machine precision and the unknowns within ~1e-8 of the limit.
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian, careful=True)
+    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian, careful=True, relax=True)
 
 
 def fit_minimal_acceleration(
@@ -1402,7 +1404,7 @@ def fit_minimal_acceleration(
     - `start_velocity`, `end_velocity`: optional world-frame angular velocities
       (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
       (zero angular acceleration).
-    - `solver`: `None` (`default_solver`: `BlockNewton(..., careful=True)`), any
+    - `solver`: `None` (`default_solver`: `BlockNewton(..., careful=True, relax=True)`), any
       optimistix root finder (applied to `grad J`), minimiser (to `J`) or
       least-squares solver (to the residuals whose squares sum to `J`); or a jaxopt
       solver instance built with `fun=None` / `residual_fun=None` (e.g.
@@ -1885,8 +1887,9 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -
             tol = default_solver(curve.keys.dtype).rtol
             remedy = (
                 f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, "
-                "careful=True)` (more accurate Hessians for hard solves, as the "
-                "default solver takes them) or a larger `max_steps` may converge"
+                "careful=True, relax=True)` (more accurate Hessians for hard solves and "
+                "accelerated chord steps, as the default solver takes them) or a larger "
+                "`max_steps` may converge"
             )
         return (
             "The minimal-acceleration fit reached the maximum number of steps "

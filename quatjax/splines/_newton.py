@@ -59,7 +59,7 @@ def block_matvec(blocks: tuple[Array, Array, Array], v: Array) -> Array:
     return out.at[:-1].add(jnp.einsum("nij,nj->ni", upper[:-1], v[1:]))
 
 
-def _step_model_change(grad: Array, step: Array, damping: Array) -> Array:
+def _step_model_change(grad: Array, step: Array, damping: Array, rhs=None) -> Array:
     """The quadratic model's change of `f`, `grad . step + step . H step / 2`, along a
     step solved from `(H + damping I) step = -grad`.
 
@@ -69,7 +69,30 @@ def _step_model_change(grad: Array, step: Array, damping: Array) -> Array:
     saved. Exact up to the solve's rounding, for the kept factorisation of a chord
     step too (`H` the kept Hessian, `damping` the one it was factored with).
     """
-    return 0.5 * (jnp.sum(grad * step) - damping * jnp.sum(step * step))
+    if rhs is None:  # the step solved for `rhs = grad`
+        return 0.5 * (jnp.sum(grad * step) - damping * jnp.sum(step * step))
+    # `step . H step = -step . rhs - damping |step|^2` for `(H + damping I) step = -rhs`
+    return jnp.sum(grad * step) - 0.5 * (jnp.sum(step * rhs) + damping * jnp.sum(step * step))
+
+
+def _relaxed(raw: Array, grad: Array, diff: Array, state, chord) -> tuple[Array, Array]:
+    """Anderson's acceleration (depth 1) of a chord step: `(step, rhs)` with
+    `(H + lambda I) step = -rhs` for the kept factorisation.
+
+    With `f_k = raw` the chord step from the new point and `f_k-1 = state.raw` the one
+    from the last, `dy = diff` the step taken between them and `df = f_k - f_k-1`, the
+    step is `f_k - gamma (dy + df)`, `gamma = df . f_k / |df|^2` (Walker & Ni 2011,
+    "Anderson acceleration for fixed-point iterations", SIAM J. Numer. Anal. 49), its
+    right-hand side `grad - gamma (state.rhs + grad - state.grad)`. Only where `chord`
+    (an accepted point, the factorisation kept) and after the first step; `|gamma|` at
+    most 1/2, 0 where `df` is zero.
+    """
+    df = raw - state.raw
+    dd = jnp.sum(df * df)
+    gamma = jnp.where(dd > 0, jnp.sum(df * raw) / jnp.where(dd > 0, dd, 1.0), 0.0)
+    gamma = jnp.where(chord & ~state.first_step, jnp.clip(gamma, -0.5, 0.5), 0.0)
+    step = raw - gamma * (diff + df)
+    return step, grad - gamma * (state.rhs + grad - state.grad)
 
 
 class _State(eqx.Module):
@@ -92,6 +115,10 @@ class _State(eqx.Module):
     # last undamped
     cautious: Bool[Array, ""]
     careful: Bool[Array, ""]  # a step of this solve was rejected or poorly predicted
+    # (`relax`) the last solve with the kept factorisation, `-(H + lambda I)^-1 grad`,
+    # and the right-hand side `r` of the step taken, `(H + lambda I) step = -r`
+    raw: Array
+    rhs: Array
 
 
 class BlockNewton(optx.AbstractMinimiser):
@@ -212,6 +239,27 @@ class BlockNewton(optx.AbstractMinimiser):
       Hessians against 361, each of 6 or 12 nodes against 8 or 16); with 6 nodes
       throughout, they took 725 (and one of the 32 sets ran out of steps). Off by
       default here, since a `hessian` of one's own must then accept the keyword.
+    - `relax`: with `hessian` given, accelerate the chord steps by Anderson's method of
+      depth 1 (`_relaxed`): a chord step from the new point minus `gamma` times the
+      last step taken plus the change of the chord step, `gamma` fitted to the last two
+      chord steps, and the quadratic model's change of that step from the
+      right-hand side it solves (`_step_model_change`). The chord iteration converges
+      linearly, at ~1e-2 per step at 60 degrees, and the acceleration takes out its
+      slowest direction. Measured on the minimal-acceleration fit (the default solver
+      has it on; against it off, everything else the same): the 1000 x 20 batch of
+      20-key walks at 60 degrees took 5.01 evaluations per member against 5.12 (992
+      against 879 members in 5, the rest 6; so most chunks of 53 members end a step
+      earlier), 0.95x the time, and ended 3.5e-9 against 4.8e-9 from a 1e-13 solve
+      (the solver's units); 12 walks of 10-1000 keys at 10-175 degrees, 97 steps against
+      99 (38 Hessians in both); 30 walks of 6 and 20 keys at 5-150 degrees at intervals
+      `10^U(-2, 0)`, 575 against 593 (347 against 349 Hessians); 12 sets of 12 random
+      rotations at intervals up to 100x apart and 20 20-key walks of 150 degrees at
+      `10^U(-2, 0)`, 2287 against 2367 steps, all 32 converged against 31 (the energy
+      is not convex there: 4 of the 32 ended at other stationary points, J 1.6-49%
+      apart; the 27 that converged in both and there, within 2.4e-12). Per step it
+      costs 3-5% at 10-100 keys (a 10-key fit 1.39 against 1.35 ms in the same 5
+      steps, alternating runs). Depths 2 and 3 gained nothing more at 60 degrees in a
+      scratch test. Off by default here, where the step counts quoted are without it.
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
@@ -229,6 +277,7 @@ class BlockNewton(optx.AbstractMinimiser):
     hessian: Any = None
     reuse: float = 0.1
     careful: bool = False
+    relax: bool = False
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
         del fn, options, f_struct, tags
@@ -259,6 +308,8 @@ class BlockNewton(optx.AbstractMinimiser):
             at_floor=jnp.array(False),
             cautious=jnp.array(False),
             careful=jnp.array(False),
+            raw=jnp.zeros_like(y),
+            rhs=jnp.zeros_like(y),
         )
 
     def step(self, fn, y, args, options, state: _State, tags):
@@ -339,13 +390,19 @@ class BlockNewton(optx.AbstractMinimiser):
                 lambda: state.factors,
             )
             factor_damping = jnp.where(refactor, damping, state.factor_damping)
-            step = -block_solve(factors, lower, grad_new)
+            raw = -block_solve(factors, lower, grad_new)
+            step, rhs = raw, grad_new
+            if self.relax:
+                step, rhs = _relaxed(raw, grad_new, diff, state, accept & ~refactor)
         # Converged when the step just taken was small, or when the Newton step from
         # here is (the Newton decrement test, Boyd & Vandenberghe 9.5.1): undamped
         # enough to be Newton's, and its predicted change below tolerance. The second
         # test ends the solve one evaluation earlier; `postprocess` then returns
         # `y + step`, which is closer still (Newton converges quadratically).
-        predicted_next = _step_model_change(grad_new, step, factor_damping)
+        if self.hessian is not None and self.relax:  # (a relaxed step's own right-hand side)
+            predicted_next = _step_model_change(grad_new, step, factor_damping, rhs)
+        else:
+            predicted_next = _step_model_change(grad_new, step, factor_damping)
         # (the damping the step was solved with: a kept factorisation's may be larger)
         undamped = jnp.maximum(damping, factor_damping) <= self.initial_damping
         newton = accept & undamped & jnp.all(jnp.isfinite(step))
@@ -379,6 +436,8 @@ class BlockNewton(optx.AbstractMinimiser):
             at_floor=floor_now,
             cautious=cautious,
             careful=careful,
+            raw=state.raw if self.hessian is None else raw,
+            rhs=state.rhs if self.hessian is None else rhs,
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
