@@ -249,7 +249,8 @@ class BlockNewton(optx.AbstractMinimiser):
       has it on; against it off, everything else the same): the 1000 x 20 batch of
       20-key walks at 60 degrees took 5.01 evaluations per member against 5.12 (992
       against 879 members in 5, the rest 6; so most chunks of 53 members end a step
-      earlier), 0.95x the time, and ended 3.5e-9 against 4.8e-9 from a 1e-13 solve
+      earlier), 0.95-1.00x the time (median 0.96x over three sets of alternating
+      runs), and ended 3.5e-9 against 4.8e-9 from a 1e-13 solve
       (the solver's units); 12 walks of 10-1000 keys at 10-175 degrees, 97 steps against
       99 (38 Hessians in both); 30 walks of 6 and 20 keys at 5-150 degrees at intervals
       `10^U(-2, 0)`, 575 against 593 (347 against 349 Hessians); 12 sets of 12 random
