@@ -1,6 +1,7 @@
 """The default solver: `BlockNewton` and the exact segment Hessians it is given."""
 
 import functools
+import types
 from fractions import Fraction
 from math import factorial
 
@@ -834,8 +835,8 @@ def test_relaxed_chord_step_solves_its_right_hand_side():
         return -block_solve(factors, h[1], r)
 
     g_prev, g, r_prev = (jnp.asarray(rng.normal(size=_TOY_SHAPE)) for _ in range(3))
-    state = type("State", (), {})()  # a stand-in with the fields `_relaxed` reads
-    state.raw, state.rhs, state.grad = solve(g_prev), r_prev, g_prev
+    # a stand-in with the fields of the solver's state that `_relaxed` reads
+    state = types.SimpleNamespace(raw=solve(g_prev), rhs=r_prev, grad=g_prev)
     state.first_step = jnp.array(False)
     raw, diff = solve(g), solve(r_prev)
     step, rhs = _relaxed(raw, g, diff, state, jnp.array(True))

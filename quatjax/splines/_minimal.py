@@ -2109,25 +2109,27 @@ class _ByFields:
         return hash(self._key)
 
 
-def _newton_solver(solver, dtype) -> BlockNewton | None:
-    """The `BlockNewton` that `_solve` runs for `solver` (the default where `None`), with
-    the fit's Hessian; `None` for any other solver."""
+def _resolved_solver(solver, dtype):
+    """The fit's `solver` argument as a solver: unwrapped (`_ByFields`), the default for
+    keys of `dtype` where `None`."""
     if isinstance(solver, _ByFields):
         solver = solver.solver
-    if solver is None:
-        solver = default_solver(dtype)
+    return default_solver(dtype) if solver is None else solver
+
+
+def _newton_solver(solver, dtype) -> BlockNewton | None:
+    """The `BlockNewton` that `_solve` runs for `solver` (`_resolved_solver`), with the
+    fit's Hessian; `None` for any other solver."""
+    solver = _resolved_solver(solver, dtype)
     if not isinstance(solver, BlockNewton):
         return None
-    return dataclasses.replace(_trust_region_in_dtype(solver), hessian=_newton_hessian)
+    return dataclasses.replace(solver, hessian=_newton_hessian)
 
 
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
     """Solve from the unknowns `x0`; the solver sees `y = x / problem.scale`."""
-    if isinstance(solver, _ByFields):
-        solver = solver.solver
+    solver = _resolved_solver(solver, x0.dtype)
     scale = problem.scale
-    if solver is None:
-        solver = default_solver(x0.dtype)
     if _is_jaxopt(solver):
         y, result, stats = _solve_jaxopt(problem, x0 / scale, solver, max_steps, throw)
         return y * scale, result, stats

@@ -437,8 +437,9 @@ class BlockNewton(optx.AbstractMinimiser):
             at_floor=floor_now,
             cautious=cautious,
             careful=careful,
-            raw=state.raw if self.hessian is None else raw,
-            rhs=state.rhs if self.hessian is None else rhs,
+            # (carried only where `relax` reads them)
+            raw=raw if self.relax and self.hessian is not None else state.raw,
+            rhs=rhs if self.relax and self.hessian is not None else state.rhs,
         )
         aux = (grad_new, hessian_new) if self.hessian is None else grad_new  # as `fn`'s
         return y_new, new_state, aux
