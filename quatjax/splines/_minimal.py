@@ -1484,7 +1484,7 @@ def _top_level_fit(backend: str):
         # without, and 1.8-1.9 ms with the checks inside the program).
         if _maybe(failed):
             messages = _failure_messages(failed, index, times, keys, v0, v1)
-            curve = eqx.branched_error_if(curve, failed, index, messages)
+            curve = _branched_error_if(curve, failed, index, messages)
         if throw and _maybe(unsolved):
             if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
                 curve = _raise_unsolved(curve, unsolved, solver)
@@ -1907,7 +1907,32 @@ def _raise_unsolved(curve: MinimalAcceleration, unsolved: Array, solver) -> Mini
     gives it, or the jaxopt check's."""
     if _is_jaxopt(solver):
         return eqx.error_if(curve, unsolved, _JAXOPT_FAILED)
-    return curve.result.error_if(curve, unsolved)
+    unsolved, result = _unbatched_if_empty((unsolved, curve.result))
+    return result.error_if(curve, unsolved)
+
+
+def _branched_error_if(x, pred, index, messages):
+    """`equinox.branched_error_if`, also under a `jax.vmap` of no members."""
+    pred, index = _unbatched_if_empty((pred, index))
+    return eqx.branched_error_if(x, pred, index, messages)
+
+
+@jax.custom_batching.custom_vmap
+def _unbatched_if_empty(tree):
+    """`tree` (a check's flag and index or result); under a `jax.vmap` of no members,
+    unbatched zeros (no error), since equinox's `branched_error_if` reduces a batched
+    index over the members (`unvmap_max`), which has no identity on none."""
+    return tree
+
+
+@_unbatched_if_empty.def_vmap
+def _(axis_size, in_batched, tree):
+    (batched,) = in_batched
+    if axis_size == 0:
+        zero = lambda a, b: jnp.zeros(a.shape[1:] if b else a.shape, a.dtype)  # noqa: E731
+        out = jax.tree_util.tree_map(zero, tree, batched)
+        return out, jax.tree_util.tree_map(lambda _: False, tree)
+    return tree, batched
 
 
 # Its own jit, so that the eager fit's program (`_deferred_fit`) and fits inside a
@@ -2053,6 +2078,14 @@ def _solve_members(problem: _Problem, x0: Array, solver, max_steps: int):
             return leaf if is_batched else jnp.broadcast_to(leaf, (axis_size, *leaf.shape))
 
         args = jax.tree_util.tree_map(batched, (problem, x0), tuple(in_batched))
+        if axis_size == 0:  # an empty batch: empty results of the members' shapes
+            member = jax.tree_util.tree_map(
+                lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), args
+            )
+            out = jax.tree_util.tree_map(
+                lambda s: jnp.zeros((0, *s.shape), s.dtype), jax.eval_shape(one, *member)
+            )
+            return out, jax.tree_util.tree_map(lambda _: True, out)
         segments = max(1, args[1].shape[1] - 1)  # args[1]: x0, (members, n, BLOCK)
         members = max(1, CHUNK // segments) if jax.default_backend() == "cpu" else axis_size
         newton = _newton_solver(solver, x0.dtype)
