@@ -221,12 +221,16 @@ def bench_batch(batch: int, n: int):
         "vmap": jax.vmap(lambda t, k: one((t, k))),
         "chunked": lambda t, k: jax.lax.map(one, (t, k), batch_size=CHUNK),
     }
+    # and the one vmap in float32, JAX's default dtype (SciPy computes in float64)
+    variants["vmap_float32"] = variants["vmap"]
     for name, fn in variants.items():
         fit = jax.jit(fn, compiler_options=qs.compiler_options())
+        dtype = jnp.float32 if name.endswith("float32") else tj.dtype
+        tn, kn = tj.astype(dtype), kj.astype(dtype)
         t0 = time.perf_counter()
-        compiled = fit.lower(tj, kj).compile()
+        compiled = fit.lower(tn, kn).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
-        out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tj, kj)), 3)
+        out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tn, kn)), 3)
         out[f"{name}_speedup"] = t_scipy / out[f"{name}_s"]
     # one eager vmap, whose fits quatjax runs in parts on one thread per core (CPU)
     eager = jax.vmap(lambda t, k: one((t, k)))
@@ -525,6 +529,12 @@ def markdown(results) -> str:
         f"{b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
         f"through `jax.lax.map(..., batch_size={CHUNK})` {b['chunked_s']:.2f} s "
         f"(compile {b['chunked_compile_s']:.1f} s, {b['chunked_speedup']:.2f}x)"
+        + (
+            f"; the one vmapped fit in float32 (JAX's default dtype; SciPy's in float64) "
+            f"{b['vmap_float32_s']:.2f} s ({b['vmap_float32_speedup']:.2f}x)"
+            if "vmap_float32_s" in b
+            else ""
+        )
         + (
             f"; one eager vmapped call (in parts, one thread per core) {b['eager_s']:.2f} s "
             f"(its first call {b['eager_first_s']:.1f} s, {b['eager_speedup']:.2f}x)"
