@@ -107,14 +107,15 @@ def test_vmap_over_no_key_sets():
     for f in (jax.vmap(fit), jax.jit(jax.vmap(fit))):
         c = f(times, keys)
         assert c.keys.shape == (0, 6, 4) and c.coefficients.shape == (0, 5, 8, 3)
-        assert c.result._value.shape == (0,) and c.stats["num_steps"].shape == (0,)
+        solved = c.result == optx.RESULTS.successful
+        assert solved.shape == (0,) and c.stats["num_steps"].shape == (0,)
         samples = jax.vmap(lambda c: c(jnp.linspace(0.0, 5.0, 3)))(c)
         assert samples.shape == (0, 3, 4)
     nested = jax.vmap(jax.vmap(fit))(np.zeros((3, 0, 6)), np.zeros((3, 0, 6, 4)))
     assert nested.keys.shape == (3, 0, 6, 4)
     times, keys = (np.stack(a) for a in zip(walk(6, 80, seed=1), walk(6, 80, seed=2), strict=True))
-    ok = jax.jit(jax.vmap(lambda t, k: fit(t, k, max_steps=1, throw=False).result._value))
-    assert np.all(ok(times, keys) != 0)  # unsolved in one step
+    short = jax.jit(jax.vmap(lambda t, k: fit(t, k, max_steps=1, throw=False).result))
+    assert np.all(short(times, keys) != optx.RESULTS.successful)  # unsolved in one step
     with pytest.raises(eqx.EquinoxRuntimeError, match="maximum number of steps"):
         eqx.filter_jit(jax.vmap(lambda t, k: fit(t, k, max_steps=1).keys))(times, keys)
 

@@ -1414,7 +1414,8 @@ def fit_minimal_acceleration(
     - `throw`: raise if the solve does not converge (also under `jit`); with
       `False`, inspect `curve.result`.
 
-    Under `jax.vmap` (many key sets of one length) the members' solves run together;
+    Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
+    curves) the members' solves run together;
     on CPU, batches of more than ~1024 segments in all run in chunks of about that
     many, which keeps the solver's work in the cache, and under one eager `jax.vmap`
     batches of at least ~2048 segments run in equal parts, one thread per core
