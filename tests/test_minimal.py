@@ -238,6 +238,9 @@ def test_bad_input():
         )
     with pytest.raises(ValueError, match="`solver` must be"):
         qs.fit_minimal_acceleration(np.arange(3.0), np.ones((3, 4)), solver="newton")
+    for steps in (-1, 2.5, True, "8"):
+        with pytest.raises(ValueError, match=r"`max_steps` must be a non-negative integer or"):
+            qs.fit_minimal_acceleration(np.arange(3.0), np.ones((3, 4)), max_steps=steps)
     # a non-converged solve is reported, and raises with throw=True
     times, keys = walk(6, 120, seed=8)
     c = qs.fit_minimal_acceleration(times, keys, max_steps=1, throw=False)

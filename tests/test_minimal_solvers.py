@@ -76,6 +76,9 @@ def test_jaxopt_and_other_optimistix_solvers_reach_the_same_curve(monkeypatch):
     with pytest.raises(Traced):
         qs.fit_minimal_acceleration(times, keys, solver=jaxopt.LBFGS(fun=None, tol=1e-3))
     assert traces == ["LBFGS", "LBFGS"], traces
+    # no step limit (`max_steps=None`) serves optimistix's solvers, not jaxopt's
+    with pytest.raises(ValueError, match=r"`max_steps=None` \(no limit\) serves optimistix"):
+        qs.fit_minimal_acceleration(times, keys, solver=jaxopt.LBFGS(fun=None), max_steps=None)
 
 
 def test_vmap_and_filter_jit():

@@ -1388,7 +1388,7 @@ def fit_minimal_acceleration(
     start_velocity: ArrayLike | None = None,
     end_velocity: ArrayLike | None = None,
     solver: Any = None,
-    max_steps: int = 256,
+    max_steps: int | None = 256,
     throw: bool = True,
 ) -> MinimalAcceleration:
     """Fit the interpolating rotation curve of least angular acceleration.
@@ -1410,7 +1410,8 @@ def fit_minimal_acceleration(
       solver instance built with `fun=None` / `residual_fun=None` (e.g.
       `jaxopt.LBFGS(fun=None)`, `jaxopt.LevenbergMarquardt(residual_fun=None)`),
       which quatjax fills in.
-    - `max_steps`: the solver's iteration limit.
+    - `max_steps`: the solver's iteration limit, a non-negative integer (0: the warm
+      start, reported unsolved), or `None` for none (optimistix solvers only).
     - `throw`: raise if the solve does not converge (also under `jit`); with
       `False`, inspect `curve.result`.
 
@@ -1441,6 +1442,21 @@ def fit_minimal_acceleration(
     # and a clamped call after a natural one 0.97 s, now a cache hit.
     times, keys = as_float(times, "times"), as_float(keys, "keys")
     dtype = keys.dtype  # the curve's dtype (`check_times_keys` casts times to it)
+    if max_steps is None and _is_jaxopt(solver):
+        raise ValueError(
+            "`max_steps=None` (no limit) serves optimistix solvers; jaxopt's need a limit."
+        )
+    if max_steps is not None:
+        if (
+            isinstance(max_steps, bool)
+            or not isinstance(max_steps, (int, np.integer))
+            or max_steps < 0
+        ):
+            raise ValueError(
+                "`max_steps` must be a non-negative integer or `None` (no limit), "
+                f"got {max_steps!r}."
+            )
+        max_steps = int(max_steps)
     clamp = (start_velocity is not None, end_velocity is not None)
     v0 = _end_velocity(start_velocity, "start_velocity", dtype)
     v1 = _end_velocity(end_velocity, "end_velocity", dtype)
