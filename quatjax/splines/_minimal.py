@@ -55,6 +55,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import operator
 import os
 import threading
 from typing import Any
@@ -1446,17 +1447,17 @@ def fit_minimal_acceleration(
         raise ValueError(
             "`max_steps=None` (no limit) serves optimistix solvers; jaxopt's need a limit."
         )
-    if max_steps is not None:
-        if (
-            isinstance(max_steps, bool)
-            or not isinstance(max_steps, (int, np.integer))
-            or max_steps < 0
-        ):
+    if max_steps is not None:  # an integer as `energy`'s `order` takes one, not a bool
+        try:
+            steps = -1 if isinstance(max_steps, bool) else operator.index(max_steps)
+        except TypeError:
+            steps = -1
+        if steps < 0:
             raise ValueError(
                 "`max_steps` must be a non-negative integer or `None` (no limit), "
                 f"got {max_steps!r}."
             )
-        max_steps = int(max_steps)
+        max_steps = steps
     clamp = (start_velocity is not None, end_velocity is not None)
     v0 = _end_velocity(start_velocity, "start_velocity", dtype)
     v1 = _end_velocity(end_velocity, "end_velocity", dtype)
