@@ -6,10 +6,9 @@ they have it; the floor is a jitted `a + b` over the same bytes (two `(N, 4)`
 arrays in, one out). Times are medians; ratios are to the floor. Also: the
 dispatch cost of one single-quaternion op (jitted and eager) against SciPy's per-call cost
 (`--dispatch` reruns only that and keeps the rest of `ops.json`),
-compile times, and (unless `--no-splines`) curve sampling and minimal-acceleration
-fitting against SciPy's `RotationSpline` (the functions of `benchmarks/splines.py`,
-which has the full spline benchmark: 10^4 keys, batches, energies, motion capture).
-Prints Markdown, writes `benchmarks/results/ops.json`.
+and compile times. Curves and fits are `benchmarks/splines.py`'s. Prints Markdown,
+writes `benchmarks/results/ops.json`; `--markdown` prints the saved run's tables again,
+of the `--sizes` and `--dtypes` given (the README's: `--markdown --sizes 1000000`).
 
     python benchmarks/ops.py [--sizes 1000 100000 1000000 10000000] [--dtypes float32 float64]
 """
@@ -288,7 +287,6 @@ def main() -> None:
     parser.add_argument(
         "--dispatch", action="store_true", help="rerun the one-quaternion timings only"
     )
-    parser.add_argument("--no-splines", action="store_true", help="skip sampling and fitting")
     parser.add_argument("--ops", nargs="+", choices=OPS, default=list(OPS), help="ops to time")
     parser.add_argument(
         "--merge", nargs="+", metavar="JSON", help="merge the rows of earlier runs into ops.json"
@@ -314,7 +312,7 @@ def main() -> None:
         args.markdown = True
     if args.markdown:
         with open(os.path.join(HERE, "results", "ops.json")) as f:
-            print(markdown(json.load(f)))
+            print(markdown(json.load(f), args.sizes, args.dtypes))
         return
     results = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -349,11 +347,6 @@ def main() -> None:
             save(results)  # a long run that is cut short keeps what it measured
     results["dispatch"] = dispatch_overhead()
     results["compile_s"] = compile_times()
-    if not args.no_splines:
-        import splines  # benchmarks/splines.py, next to this file
-
-        results["sampling"] = splines.bench_sampling(args.repeat)
-        results["fit"] = splines.bench_fit([10, 100, 1000], args.repeat)
     save(results)
     print(markdown(results))
 
@@ -366,15 +359,21 @@ def save(results) -> None:
     os.replace(path + ".tmp", path)
 
 
-def markdown(results) -> str:
+def markdown(results, sizes=None, dtypes=None) -> str:
+    """The tables of `results`, of the given `sizes` and `dtypes` (all by default)."""
     peers = ["numpy-quaternion", "SciPy", "jaxlie", "fastquat"]
+    shown = [
+        r
+        for r in results["rows"]
+        if (sizes is None or r["n"] in sizes) and (dtypes is None or r["dtype"] in dtypes)
+    ]
     lines = [
         f"Machine: {results['machine']}. Ratios to the floor (jitted `a + b`, timed next to "
         "every run; medians); lower is better.\n"
     ]
-    for dtype in sorted({r["dtype"] for r in results["rows"]}):
-        for n in sorted({r["n"] for r in results["rows"] if r["dtype"] == dtype}):
-            rows = [r for r in results["rows"] if r["dtype"] == dtype and r["n"] == n]
+    for dtype in sorted({r["dtype"] for r in shown}):
+        for n in sorted({r["n"] for r in shown if r["dtype"] == dtype}):
+            rows = [r for r in shown if r["dtype"] == dtype and r["n"] == n]
             lines.append(f"\n**{dtype}, N = {n:.0e}** (floor {rows[0]['floor_s'] * 1e3:.3f} ms)\n")
             lines.append("| op | quatjax | " + " | ".join(peers) + " |")
             lines.append("| --- | ---: |" + " ---: |" * len(peers))
@@ -401,21 +400,6 @@ def markdown(results) -> str:
     lines.append(
         "Compile times (s, N = 1000): " + ", ".join(f"{k} {v:.2f}" for k, v in c.items()) + "."
     )
-    if "sampling" in results:
-        lines.append("\nSampling 10^5 times on a 100-key curve, float64 (SciPy `RotationSpline`):")
-        import splines  # benchmarks/splines.py, next to this file
-
-        lines.append("\n" + splines.sampling_table(results["sampling"]))
-        lines.append("\nMinimal-acceleration fit, 60-degree steps (SciPy: `RotationSpline`):\n")
-        lines.append(
-            "| keys | quatjax (ms) | compile (s) | SciPy (ms) | quatjax / SciPy |\n"
-            "| ---: | ---: | ---: | ---: | ---: |"
-        )
-        for r in results["fit"]:
-            lines.append(
-                f"| {r['n']} | {r['quatjax_ms']:.1f} | {r['compile_s']:.1f} | "
-                f"{r['scipy_ms']:.2f} | {r['ratio']:.0f}x |"
-            )
     return "\n".join(lines)
 
 
