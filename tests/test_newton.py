@@ -538,6 +538,57 @@ def test_eager_vmapped_fits_split_over_cores(monkeypatch):
             jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))(times, keys)
 
 
+def test_fits_off_cpu_take_the_one_program_paths(monkeypatch):
+    """Off CPU (a GPU, as `jax.default_backend()` names it; emulated here, since CI has
+    none) the fit takes none of its CPU paths: an eager `jax.vmap` is one program with
+    every member in one chunk (no parts on threads, no chunks of `CHUNK` segments), one
+    long eager fit is one program (no windows), and neither gets the CPU's compiler
+    options; the results equal the CPU paths' and a bad member still raises."""
+    chunks, threads, windows, options = [], [], [], []
+    spies = {
+        # the members' chunks (strided); the per-segment work's chunks are not strided
+        "_map_in_chunks": lambda f, xs, most, strided=False: strided and chunks.append(most),
+        "_in_threads": lambda *args: threads.append(args[-1]),
+        "_in_parts": lambda *args: windows.append(args[-1]),
+        "compiler_options": lambda backend=None: options.append(backend),
+    }
+    for name, record in spies.items():
+        original = getattr(m, name)
+
+        def spy(*args, _original=original, _record=record, **kw):
+            _record(*args, **kw)
+            return _original(*args, **kw)
+
+        monkeypatch.setattr(m, name, spy)
+    monkeypatch.setattr(m, "CHUNK", 23)  # 11 segments per fit: 2 members per chunk
+    monkeypatch.setattr(m, "PART_SEGMENTS", 40)
+    monkeypatch.setattr(m, "_cores", lambda: 2)
+    monkeypatch.delenv("QUATJAX_FIT_THREADS", raising=False)
+    # 7 members (a batch size no other test traces) and 130 keys: on CPU, two parts of 4
+    # members in chunks of 2, and two windows
+    batch = [walk(N_KEYS, 20 + 25 * i, seed=70 + i) for i in range(7)]
+    times = jnp.asarray(batch[0][0])
+    keys = jnp.stack([jnp.asarray(b[1]) for b in batch])
+    long_times, long_keys = (jnp.asarray(a) for a in walk(130, 90, seed=77))
+    vmapped = jax.vmap(qs.fit_minimal_acceleration, in_axes=(None, 0))
+    on_cpu = vmapped(times, keys), qs.fit_minimal_acceleration(long_times, long_keys)
+    assert threads == [2] and windows == [2] and set(chunks) == {2}, (threads, windows, chunks)
+
+    chunks.clear(), threads.clear(), windows.clear()
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    off_cpu = vmapped(times, keys), qs.fit_minimal_acceleration(long_times, long_keys)
+    assert chunks == [7] and threads == [] and windows == [], (chunks, threads, windows)
+    assert "gpu" in options and "cpu" not in options[options.index("gpu") :], options
+    for a, b in zip(off_cpu, on_cpu, strict=True):
+        assert bool(jnp.all(a.result == optx.RESULTS.successful))
+        for name in ("coefficients", "velocities", "accelerations"):
+            x, y = getattr(a, name), getattr(b, name)
+            np.testing.assert_allclose(x, y, atol=1e-9 * float(jnp.abs(y).max()), err_msg=name)
+    bad = jnp.stack([times] * 7).at[5, 4].set(times[3])
+    with pytest.raises(eqx.EquinoxRuntimeError, match="in member 5 of the vmapped batch"):
+        jax.vmap(qs.fit_minimal_acceleration)(bad, keys)
+
+
 @pytest.mark.parametrize("n", [3 * 256 + 2, 1000, 10_000, 10_001])
 @pytest.mark.parametrize("parts", [2, 3, 7])
 def test_parts_of_one_long_fit_overlap_by_enough(n, parts):
