@@ -36,6 +36,10 @@ from ._expmap import to_rotvec as to_rotvec
 from ._interpolation import lerp as lerp
 from ._interpolation import nlerp as nlerp
 from ._interpolation import slerp as slerp
+from ._jacobians import left_jacobian as left_jacobian
+from ._jacobians import left_jacobian_inverse as left_jacobian_inverse
+from ._jacobians import right_jacobian as right_jacobian
+from ._jacobians import right_jacobian_inverse as right_jacobian_inverse
 from ._rotations import align_vectors as align_vectors
 from ._rotations import canonicalize as canonicalize
 from ._rotations import from_two_vectors as from_two_vectors

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 import quatjax as qj
 from quatjax import splines as qs
+from quatjax._jacobians import coefficient_table, coefficients
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import block_factor, block_solve, block_thomas
 from quatjax.splines._classic import _key_tangents
@@ -24,7 +25,6 @@ from quatjax.splines._newton import (
     block_matvec,
     minimise_members,
 )
-from quatjax.splines._so3 import coefficient_table, coefficients
 
 from .helpers import jit_with_options as jit
 from .test_splines import walk

@@ -148,6 +148,10 @@ def _public_op_calls(rng, dtype):
         "from_two_vectors": (qj.from_two_vectors, (u, v)),
         "mean": (qj.mean, (p, t, 0)),
         "align_vectors": (qj.align_vectors, (u, v)),
+        "right_jacobian": (qj.right_jacobian, (u,)),
+        "left_jacobian": (qj.left_jacobian, (u,)),
+        "right_jacobian_inverse": (qj.right_jacobian_inverse, (u,)),
+        "left_jacobian_inverse": (qj.left_jacobian_inverse, (u,)),
     }
 
 

@@ -71,6 +71,7 @@ from .._algebra import _mul
 from .._base import as_float
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
+from .._jacobians import coefficient_table, coefficients, inverse_coefficient
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
@@ -93,13 +94,7 @@ from ._curve import (
     where_inputs_fail,
 )
 from ._newton import BlockNewton, minimise_members
-from ._so3 import (
-    body_rates,
-    coefficient_table,
-    coefficients,
-    inverse_coefficient,
-    right_jacobian_solve,
-)
+from ._so3 import body_rates, right_jacobian_solve
 
 N_BUBBLES = 2
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
