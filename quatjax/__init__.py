@@ -33,6 +33,7 @@ from ._expmap import log as log
 from ._expmap import power as power
 from ._expmap import to_axis_angle as to_axis_angle
 from ._expmap import to_rotvec as to_rotvec
+from ._integrate import integrate_angular_velocity as integrate_angular_velocity
 from ._interpolation import lerp as lerp
 from ._interpolation import nlerp as nlerp
 from ._interpolation import slerp as slerp
