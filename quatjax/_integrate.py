@@ -55,7 +55,8 @@ def integrate_angular_velocity(
     frame (`q' = 1/2 (0, omega) q`, the default) or the body frame (`frame="body"`,
     `q' = 1/2 q (0, omega)`), for example a curve's `c.angular_velocity` or an
     interpolant of gyroscope samples; it must be traceable by JAX. `q0` `(..., 4)` is the
-    orientation at `times[0]` (normalised here). Returns `(m, *batch, 4)` with
+    orientation at `times[0]` (normalised here; `times` take its dtype, as the curves'
+    take their keys'). Returns `(m, *batch, 4)` with
     `result[0] = q0`, the batch that of `q0` and `omega(t)` broadcast together. Each
     interval of `times` takes `substeps` fourth-order Magnus steps (module docstring),
     two evaluations of `omega` each; the times may decrease (integration backwards).
@@ -93,7 +94,11 @@ def integrate_angular_velocity(
             f"do not broadcast: `q0` batch shape {q0.shape[:-1]}, `omega(t)` batch shape "
             f"{tuple(sample.shape[:-1])}."
         ) from None
-    start = jnp.broadcast_to(q0 / jnp.linalg.norm(q0, axis=-1, keepdims=True), (*batch, 4))
+    times = eqx.error_if(times, ~jnp.all(jnp.isfinite(times)), "`times` must be finite.")
+    norm = jnp.linalg.norm(q0, axis=-1, keepdims=True)
+    bad = ~jnp.all(jnp.isfinite(q0)) | jnp.any(norm == 0)
+    q0 = eqx.error_if(q0, bad, "`q0` must be finite and non-zero (a rotation).")
+    start = jnp.broadcast_to(q0 / norm, (*batch, 4))
     return _integrate(omega, times, start, frame == "world", substeps)
 
 

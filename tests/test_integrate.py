@@ -5,6 +5,7 @@ vectors whose rates come from the Jacobians of the exponential (exact orientatio
 every time; the order of convergence), and a fitted curve's own orientation.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -177,6 +178,14 @@ def test_bad_input():
         call(omega=lambda t: jnp.ones(3, jnp.float32))
     with pytest.raises(ValueError, match=r"do not broadcast: `q0` batch shape \(2,\)"):
         call(q0=jnp.ones((2, 4)), omega=lambda t: jnp.ones((3, 3)))
+    # values: non-finite times, a NaN or zero start (eagerly and under `jit`)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="`times` must be finite"):
+        call(times=jnp.array([0.0, jnp.nan, 1.0]))
+    for start in (jnp.array([1.0, jnp.nan, 0, 0]), jnp.zeros(4)):
+        with pytest.raises(eqx.EquinoxRuntimeError, match="`q0` must be finite and non-zero"):
+            call(q0=start)
+        with pytest.raises(eqx.EquinoxRuntimeError, match="`q0` must be finite and non-zero"):
+            jax.block_until_ready(eqx.filter_jit(lambda q: call(q0=q))(start))
     # one start time only: the start itself
     np.testing.assert_array_equal(call(times=jnp.zeros(1)), q0[None])
 
