@@ -276,12 +276,12 @@ def test_newton_stops_where_the_energy_reaches_its_rounding():
     assert float(jnp.max(qj.distance(c(jnp.asarray(times)), jnp.asarray(keys)))) < 1e-12
 
 
-def _assert_at_newtons_limit(c, times, keys, careful=False):
-    """`c` is where Newton at every step (the fit's Hessian) reaches at 1e-12: J to 1e-11,
-    the velocities to 1e-8 of their largest."""
+def _assert_at_newtons_limit(c, times, keys, careful=False, j_rtol=1e-11):
+    """`c` is where Newton at every step (the fit's Hessian) reaches at 1e-12: J to
+    `j_rtol`, the velocities to 1e-8 of their largest."""
     newton = qs.BlockNewton(rtol=1e-12, atol=1e-12, reuse=0.0, careful=careful)
     ref = qs.fit_minimal_acceleration(times, keys, solver=newton, max_steps=1000)
-    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
+    np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=j_rtol)
     np.testing.assert_allclose(
         c.velocities, ref.velocities, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(ref.velocities)))
     )
@@ -300,7 +300,11 @@ def test_damping_after_a_rejection_follows_nielsen():
     times = np.concatenate([[0.0], np.cumsum(dt)])
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)  # raises if out of steps
     assert int(c.stats["num_steps"]) < 256
-    _assert_at_newtons_limit(c, times, keys)
+    # J to 1e-10: at XLA's default options the two solves of this set stop 2.5e-11 apart
+    # in J (velocities 2.5e-9 of their largest, 65 and 68 steps), where the test run's
+    # options give equal results; a change of ~1e-13 in the inverse Jacobian's series
+    # (12 terms instead of 8) had been enough to move them off each other
+    _assert_at_newtons_limit(c, times, keys, j_rtol=1e-10)
 
 
 def test_a_poorly_predicted_step_makes_the_damping_cautious():
