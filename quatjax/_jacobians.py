@@ -165,7 +165,7 @@ def right_jacobian(rotvec: ArrayLike) -> Matrix:
     `(..., 3) -> (..., 3, 3)`:
 
     `J_r(r) = I - (1 - cos t)/t^2 [r]x + (t - sin t)/t^3 [r]x^2`, `t = |r|` (Chirikjian
-    2011, eq. 10.86; Sola et al. 2018, eq. 143): for a small `d`,
+    2011, eq. 10.86; Sola et al. 2018, eqs. 143-146): for a small `d`,
     `from_rotvec(r + d) ~ multiply(from_rotvec(r), from_rotvec(J_r(r) @ d))`, and the
     body angular velocity of `from_rotvec(r(t))` is `J_r(r) r'`. Smooth everywhere,
     with exact derivatives of every order at `r = 0` (module docstring).
@@ -195,7 +195,7 @@ def right_jacobian_inverse(rotvec: ArrayLike) -> Matrix:
     """Inverse of `right_jacobian(rotvec)`, `(..., 3) -> (..., 3, 3)`, in closed form:
 
     `J_r(r)^-1 = I + [r]x / 2 + (1/t^2 - cot(t/2)/(2 t)) [r]x^2`, `t = |r|` (Sola et al.
-    2018, eq. 144): for a small `d` and `t < pi`,
+    2018, eqs. 143-146): for a small `d` and `t < pi`,
     `to_rotvec(multiply(from_rotvec(r), from_rotvec(d))) ~ r + J_r(r)^-1 @ d`. Smooth
     for `t < 2 pi`; unbounded near the non-zero multiples of `2 pi`, where `J_r` is
     singular.
