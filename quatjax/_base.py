@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import operator
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -139,6 +140,23 @@ def broadcast_batch(**named: tuple[int, ...]) -> tuple[int, ...]:
     except ValueError:
         got = ", ".join(f"`{k}` batch shape {tuple(v)}" for k, v in named.items())
         raise ValueError(f"Shapes do not broadcast: {got}.") from None
+
+
+def check_count(value, name: str, least: int, alternative: str = "") -> int:
+    """`value` as a Python integer of at least `least` (0: "non-negative", 1: "positive"):
+    ints, NumPy integers and anything with `__index__` (a 0-d integer array), not bools;
+    else a `ValueError` naming it, and `alternative`, what else it may be (as
+    `" or `None` (no limit)"`)."""
+    count = None
+    if not isinstance(value, bool):
+        try:
+            count = operator.index(value)
+        except TypeError:
+            pass
+    if count is None or count < least:
+        kind = "positive" if least == 1 else "non-negative" if least == 0 else f">= {least}"
+        raise ValueError(f"`{name}` must be a {kind} integer{alternative}, got {value!r}.")
+    return count
 
 
 def same_dtype(name_a: str, a: Array, name_b: str, b: Array) -> None:

@@ -19,7 +19,6 @@ renormalised only against rounding), and the global error is `O(h^4)`.
 from __future__ import annotations
 
 import math
-import operator
 from collections.abc import Callable
 
 import equinox as eqx
@@ -27,18 +26,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._algebra import _mul
-from ._base import as_float, check_last
+from ._algebra import _mul, _norm2
+from ._base import as_float, broadcast_batch, check_count, check_last, cross, same_dtype
 from ._expmap import _exp_pure
 
 _GAUSS = (0.5 - math.sqrt(3.0) / 6.0, 0.5 + math.sqrt(3.0) / 6.0)
 _COMMUTATOR = math.sqrt(3.0) / 12.0
-
-
-def _cross(a: Array, b: Array) -> Array:
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
 def integrate_angular_velocity(
@@ -65,14 +58,7 @@ def integrate_angular_velocity(
     """
     if frame not in ("world", "body"):
         raise ValueError(f"`frame` must be 'world' or 'body', got {frame!r}.")
-    if isinstance(substeps, bool):
-        raise ValueError(f"`substeps` must be a positive integer, got {substeps!r}.")
-    try:
-        substeps = operator.index(substeps)
-    except TypeError:
-        raise ValueError(f"`substeps` must be a positive integer, got {substeps!r}.") from None
-    if substeps < 1:
-        raise ValueError(f"`substeps` must be a positive integer, got {substeps!r}.")
+    substeps = check_count(substeps, "substeps", 1)
     if not callable(omega):
         raise ValueError(f"`omega` must be a function of time, got {type(omega).__name__}.")
     q0 = check_last(q0, 4, "q0")
@@ -82,23 +68,13 @@ def integrate_angular_velocity(
     sample = jax.eval_shape(omega, times[0])
     if len(sample.shape) == 0 or sample.shape[-1] != 3:
         raise ValueError(f"`omega(t)` must return shape (..., 3), got shape {tuple(sample.shape)}.")
-    if sample.dtype != q0.dtype:
-        raise ValueError(
-            f"`omega(t)` returned dtype {sample.dtype} but `q0` has dtype {q0.dtype}: "
-            "convert one of them."
-        )
-    try:
-        batch = jnp.broadcast_shapes(q0.shape[:-1], sample.shape[:-1])
-    except ValueError:
-        raise ValueError(
-            f"do not broadcast: `q0` batch shape {q0.shape[:-1]}, `omega(t)` batch shape "
-            f"{tuple(sample.shape[:-1])}."
-        ) from None
+    same_dtype("omega(t)", sample, "q0", q0)
+    batch = broadcast_batch(**{"q0": q0.shape[:-1], "omega(t)": sample.shape[:-1]})
     times = eqx.error_if(times, ~jnp.all(jnp.isfinite(times)), "`times` must be finite.")
-    norm = jnp.linalg.norm(q0, axis=-1, keepdims=True)
-    bad = ~jnp.all(jnp.isfinite(q0)) | jnp.any(norm == 0)
+    norm2 = _norm2(q0)
+    bad = ~jnp.all(jnp.isfinite(q0)) | jnp.any(norm2 == 0)
     q0 = eqx.error_if(q0, bad, "`q0` must be finite and non-zero (a rotation).")
-    start = jnp.broadcast_to(q0 / norm, (*batch, 4))
+    start = jnp.broadcast_to(q0 * jax.lax.rsqrt(norm2)[..., None], (*batch, 4))
     return _integrate(omega, times, start, frame == "world", substeps)
 
 
@@ -114,10 +90,10 @@ def _integrate(omega, times: Array, start: Array, world: bool, substeps: int) ->
     def step(q, t, h):
         w1 = jnp.asarray(omega(t + _GAUSS[0] * h))
         w2 = jnp.asarray(omega(t + _GAUSS[1] * h))
-        phi = 0.5 * h * (w1 + w2) + (sign * _COMMUTATOR) * (h * h) * _cross(w1, w2)
+        phi = 0.5 * h * (w1 + w2) + (sign * _COMMUTATOR) * (h * h) * cross(w1, w2)
         turn = _exp_pure(0.5 * phi)
         q = _mul(turn, q) if world else _mul(q, turn)
-        return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+        return q * jax.lax.rsqrt(_norm2(q))[..., None]
 
     def interval(q, span):
         t0, t1 = span

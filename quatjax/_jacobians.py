@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
 
+from ._algebra import _norm2
 from ._base import Matrix, check_last, compiled
 
 _TERMS = 8  # Taylor terms of a, b and their derivatives below the threshold
@@ -140,12 +141,12 @@ def inverse_coefficient(s: Array) -> Array:
     return jnp.where(small, _horner(_C, ss), closed)
 
 
-def _with_skew(r: Array, first: Array, second: Array) -> Array:
-    """`I + first K + second K^2` `(..., 3, 3)` for `K = [r]x`; `first`, `second` `(...)`.
+def _with_skew(r: Array, s: Array, first, second: Array) -> Array:
+    """`I + first K + second K^2` `(..., 3, 3)` for `K = [r]x`, `s = |r|^2`; `first`,
+    `second` `(...)` or scalars.
 
-    `K^2 = r r^T - |r|^2 I`, entry by entry (no batched matrix products)."""
+    `K^2 = r r^T - s I`, entry by entry (no batched matrix products)."""
     x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    s = x * x + y * y + z * z
     diag = 1.0 - second * s
     rows = [
         [diag + second * x * x, second * x * y - first * z, second * x * z + first * y],
@@ -153,10 +154,6 @@ def _with_skew(r: Array, first: Array, second: Array) -> Array:
         [second * z * x - first * y, second * z * y + first * x, diag + second * z * z],
     ]
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
-
-
-def _squared_angle(r: Array) -> Array:
-    return r[..., 0] * r[..., 0] + r[..., 1] * r[..., 1] + r[..., 2] * r[..., 2]
 
 
 @compiled()
@@ -171,8 +168,9 @@ def right_jacobian(rotvec: ArrayLike) -> Matrix:
     with exact derivatives of every order at `r = 0` (module docstring).
     """
     r = check_last(rotvec, 3, "rotvec")
-    a, b, _, _ = coefficients(_squared_angle(r))
-    return _with_skew(r, -a, b)
+    s = _norm2(r)
+    a, b, _, _ = coefficients(s)
+    return _with_skew(r, s, -a, b)
 
 
 @compiled()
@@ -186,8 +184,9 @@ def left_jacobian(rotvec: ArrayLike) -> Matrix:
     `J_l(r) = to_matrix(from_rotvec(r)) @ J_r(r)`.
     """
     r = check_last(rotvec, 3, "rotvec")
-    a, b, _, _ = coefficients(_squared_angle(r))
-    return _with_skew(r, a, b)
+    s = _norm2(r)
+    a, b, _, _ = coefficients(s)
+    return _with_skew(r, s, a, b)
 
 
 @compiled()
@@ -201,9 +200,8 @@ def right_jacobian_inverse(rotvec: ArrayLike) -> Matrix:
     singular.
     """
     r = check_last(rotvec, 3, "rotvec")
-    return _with_skew(
-        r, jnp.full(r.shape[:-1], 0.5, r.dtype), inverse_coefficient(_squared_angle(r))
-    )
+    s = _norm2(r)
+    return _with_skew(r, s, 0.5, inverse_coefficient(s))
 
 
 @compiled()
@@ -216,6 +214,5 @@ def left_jacobian_inverse(rotvec: ArrayLike) -> Matrix:
     `2 pi`.
     """
     r = check_last(rotvec, 3, "rotvec")
-    return _with_skew(
-        r, jnp.full(r.shape[:-1], -0.5, r.dtype), inverse_coefficient(_squared_angle(r))
-    )
+    s = _norm2(r)
+    return _with_skew(r, s, -0.5, inverse_coefficient(s))

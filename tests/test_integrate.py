@@ -174,7 +174,8 @@ def test_bad_input():
         call(q0=jnp.ones(3))
     with pytest.raises(ValueError, match=r"`omega\(t\)` must return shape \(\.\.\., 3\)"):
         call(omega=lambda t: jnp.ones(4))
-    with pytest.raises(ValueError, match="returned dtype float32 but `q0` has dtype float64"):
+    dtypes = r"`omega\(t\)` has dtype float32 but `q0` has dtype float64"
+    with pytest.raises(ValueError, match=dtypes):
         call(omega=lambda t: jnp.ones(3, jnp.float32))
     with pytest.raises(ValueError, match=r"do not broadcast: `q0` batch shape \(2,\)"):
         call(q0=jnp.ones((2, 4)), omega=lambda t: jnp.ones((3, 3)))

@@ -55,7 +55,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
-import operator
 import os
 import threading
 from typing import Any
@@ -68,7 +67,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from .._algebra import _mul
-from .._base import as_float
+from .._base import as_float, check_count
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
 from .._jacobians import coefficient_table, coefficients, inverse_coefficient
@@ -1442,17 +1441,8 @@ def fit_minimal_acceleration(
         raise ValueError(
             "`max_steps=None` (no limit) serves optimistix solvers; jaxopt's need a limit."
         )
-    if max_steps is not None:  # an integer as `energy`'s `order` takes one, not a bool
-        try:
-            steps = -1 if isinstance(max_steps, bool) else operator.index(max_steps)
-        except TypeError:
-            steps = -1
-        if steps < 0:
-            raise ValueError(
-                "`max_steps` must be a non-negative integer or `None` (no limit), "
-                f"got {max_steps!r}."
-            )
-        max_steps = steps
+    if max_steps is not None:
+        max_steps = check_count(max_steps, "max_steps", 0, " or `None` (no limit)")
     clamp = (start_velocity is not None, end_velocity is not None)
     v0 = _end_velocity(start_velocity, "start_velocity", dtype)
     v1 = _end_velocity(end_velocity, "end_velocity", dtype)

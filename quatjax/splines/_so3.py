@@ -1,5 +1,5 @@
 """Closed-form kinematics of `q = Exp(r)` (rotation vector `r`): the right Jacobian
-applied and solved, and the body rates.
+solved, and the body rates.
 
 With `K = [r]x`, `theta = |r|`, `s = theta^2` and the coefficients `a(s)`, `b(s)`,
 `c(s)` of `quatjax._jacobians` (`J_r(r) = I - a K + b K^2`, `J_r(r)^-1 = I + K/2 +
@@ -20,13 +20,6 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from .._jacobians import coefficients, inverse_coefficient
-
-
-def right_jacobian_apply(r: Array, v: Array) -> Array:
-    """`J_r(r) v` for `(..., 3)` arrays."""
-    a, b, _, _ = coefficients(jnp.sum(r * r, axis=-1))
-    rv = jnp.cross(r, v)
-    return v - a[..., None] * rv + b[..., None] * jnp.cross(r, rv)
 
 
 def right_jacobian_solve(r: Array, w: Array) -> Array:
