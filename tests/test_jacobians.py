@@ -102,17 +102,25 @@ def test_identities(direction, angle):
     np.testing.assert_allclose(np.linalg.det(np.asarray(jr)), det, atol=1e-14)
 
 
+def _bernoulli(count: int) -> list[Fraction]:
+    numbers = [Fraction(1)]
+    for m in range(1, count + 1):
+        numbers.append(-sum(comb(m + 1, k) * numbers[k] for k in range(m)) / (m + 1))
+    return numbers
+
+
+# the exact Taylor coefficients in `s` of `a`, `b` and `c` (60 terms; `c`'s series
+# converges for `s < 4 pi^2`), computed once
+_BERNOULLI = _bernoulli(120)
+_A = [Fraction((-1) ** k, factorial(2 * k + 2)) for k in range(60)]
+_B = [Fraction((-1) ** k, factorial(2 * k + 3)) for k in range(60)]
+_C = [-((-1) ** n) * _BERNOULLI[2 * n] / factorial(2 * n) for n in range(1, 61)]
+
+
 def _exact_coefficients(s: float) -> tuple[float, float, float]:
-    """`a(s), b(s), c(s)` from their Taylor series in exact rationals (60 terms; `c`'s
-    converges for `s < 4 pi^2`)."""
+    """`a(s), b(s), c(s)` from their Taylor series in exact rationals."""
     s = Fraction(s)
-    a = sum(Fraction((-1) ** k, factorial(2 * k + 2)) * s**k for k in range(60))
-    b = sum(Fraction((-1) ** k, factorial(2 * k + 3)) * s**k for k in range(60))
-    bern = [Fraction(1)]
-    for m in range(1, 121):
-        bern.append(-sum(comb(m + 1, k) * bern[k] for k in range(m)) / (m + 1))
-    c = sum(-((-1) ** n) * bern[2 * n] / factorial(2 * n) * s ** (n - 1) for n in range(1, 61))
-    return float(a), float(b), float(c)
+    return tuple(float(sum(c * s**k for k, c in enumerate(coef))) for coef in (_A, _B, _C))
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
