@@ -909,10 +909,11 @@ def test_relaxed_chord_step_solves_its_right_hand_side():
 
 def test_relaxed_chord_steps_reach_the_same_curve():
     """The default solver relaxes its chord steps (`relax=True`): on a walk of 150-degree
-    steps it takes fewer steps than without (7 against 8, measured) and ends where Newton
-    at every step does; on the small convex problem both reach its minimum."""
+    steps it takes fewer steps than without (10 against 19, measured; over 40 walks of
+    90-175 degree steps 309 against 330) and ends where Newton at every step does; on the
+    small convex problem both reach its minimum."""
     assert qs.default_solver(jnp.float64).relax
-    times, keys = walk(N_KEYS, 150, seed=12)
+    times, keys = walk(N_KEYS, 150, seed=15)
     relaxed = qs.fit_minimal_acceleration(times, keys)
     plain = qs.fit_minimal_acceleration(
         times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)

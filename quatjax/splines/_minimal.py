@@ -10,26 +10,37 @@ is J/4). The optimum is a Riemannian cubic of the bi-invariant metric:
 continuous at the keys (C2), `omega' = 0` at free ("natural") ends.
 
 Representation (ours, in the spirit of Ramamoorthi & Barr's "simple cubic basis
-functions and unconstrained minimisation"): on segment `i`,
+functions and unconstrained minimisation"): on segment `i`, in the chart at the
+middle of its key step `delta_i = Log(q_i^-1 q_i+1)`,
 
-    q(t) = q_i Exp(r(u)),   u = (t - t_i) / h_i,
+    q(t) = m_i Exp(r(u)),   m_i = q_i Exp(delta_i / 2),   u = (t - t_i) / h_i,
 
 with `r` a polynomial in `u` of degree 7 with values in R^3 (rotation vectors):
-the quintic Hermite interpolant of `r(0) = 0`, `r(1) = Log(q_i^-1 q_i+1)` and of
-first and second derivatives derived from the *key unknowns* `(omega_i,
-alpha_i)` (body angular velocity and acceleration at each key), plus two
-"bubble" terms `u^3 (1-u)^3 (b0 + b1 (2u - 1))` that vanish to second order at
-both ends. Whatever the unknowns, the curve interpolates every key and is C2 by
-construction; the solver only lowers J. The right-end data use the right
-Jacobian of Exp: `omega = J_r(r) r'` and `alpha = J_r(r) r'' + (dJ_r[r'] r')`,
-inverted exactly.
+the quintic Hermite interpolant of `r(0) = -delta_i / 2`, `r(1) = delta_i / 2` and of
+first and second derivatives derived from the *key unknowns* `(omega_i, alpha_i)`
+(body angular velocity and acceleration at each key), plus two "bubble" terms
+`u^3 (1-u)^3 (b0 + b1 (2u - 1))` that vanish to second order at both ends. Whatever
+the unknowns, the curve interpolates every key and is C2 by construction; the solver
+only lowers J. The end data use the right Jacobian of Exp: `omega = J_r(r) r'` and
+`alpha = J_r(r) r'' + (dJ_r[r'] r')`, inverted exactly, at both ends.
 
-Why degree 7: keys about one axis give the scalar cubic spline exactly (degree 3
-is in the family); for curved paths the bubbles absorb what the Hermite quintic
-cannot. Measured on 20 random keys with 90-degree steps and random intervals:
-J = 254.608840 with no bubbles, 254.593314 with one, 254.591794 with two (the
-default) and 254.591762 with three, so two bubbles are about 1.3e-7 (relative)
-above the three-bubble curve (four bubbles made Newton stall at 1e-10).
+Why degree 7: keys about one axis give the scalar cubic spline exactly (degree 3 is in
+the family); for curved paths the bubbles absorb what the Hermite quintic cannot. Why
+the middle: there `|r| <= |delta_i| / 2 < pi / 2`, where `Exp` bends little. Against the
+exact optimum (Riemannian cubics solved by multiple shooting,
+`tests/test_riemannian_cubic.py`; walks of 6 and 12 keys, 3 seeds each), J's excess is
+at most 2e-8 (60-degree steps), 9e-8 (90), 2.7e-7 (120), 9e-7 (150), 4.4e-6 (165) and
+1.8e-5 (175), where the chart at the segment's first key (`r(0) = 0`, as first built)
+gave 1.8e-8, 1.8e-7, 2.9e-6, 4.2e-5, 1.9e-4 and 5.6e-4, at 1.02x the time of a vmapped
+chunk of 53 fits of 20 keys, 0.98x at 1000 keys (one step fewer) and 1.09x at 10^4 keys
+(alternating runs; the left end's data now take the inverse Jacobian too, both ends as
+one array). Not so on a walk whose one long interval (1.57 s beside 0.40-0.78 s) the
+optimum spins around on: there the excess was 1.6e-6 (90 degrees) and 1.2e-5 (120) in
+the middle chart, 1.5e-6 and 7.7e-6 in the first, and from 150 degrees on the shooting
+found no Riemannian cubic near the fit. Three bubbles in the middle chart (a prototype,
+on those walks and a fourth seed) gave at most 2.1e-6 at 175 degrees, and 3.6e-6 at 120
+on that walk (not built: blocks of 15 unknowns instead of 12); in the first chart three
+and four bubbles had reached 1.6e-4 and 3.3e-5 at 175 degrees (6 keys).
 
 Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose
 squares sum to J. Each touches the unknowns of two neighbouring keys only, so the
@@ -151,30 +162,33 @@ def _exp_rv(r: Array) -> Array:
     return _exp_pure(0.5 * r)
 
 
-def _right_data(delta: Array, w1: Array, a1: Array) -> tuple[Array, Array]:
-    """`dr/dt` and `d2r/dt2` at a segment's right end from its key's `omega`, `alpha`.
+def _end_data(rho: Array, w: Array, a: Array) -> tuple[Array, Array]:
+    """`dr/dt` and `d2r/dt2` at a segment's end `r = rho` from its key's `omega`, `alpha`.
 
     `omega = J_r(r) r'` and `alpha = J_r(r) r'' + (dJ_r[r'] r')`, inverted exactly.
     """
-    rdot1 = right_jacobian_solve(delta, w1)
-    _, curv = body_rates(delta, rdot1, jnp.zeros_like(delta))
-    return rdot1, right_jacobian_solve(delta, a1 - curv)
+    rdot = right_jacobian_solve(rho, w)
+    _, curv = body_rates(rho, rdot, jnp.zeros_like(rho))
+    return rdot, right_jacobian_solve(rho, a - curv)
 
 
 def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> Array:
-    """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment.
+    """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment, in the
+    chart at its midpoint (`r(0) = -delta / 2`, `r(1) = delta / 2`).
 
     `left`: the `(BLOCK,)` unknowns at the segment's first key (its bubbles are
     `left[6:]`); `right`: the first 6 unknowns (`omega`, `alpha`) at its last key.
     """
-    w0, a0, bubbles = left[..., 0:3], left[..., 3:6], left[..., 6:]
-    rdot1, rddot1 = _right_data(delta, right[..., 0:3], right[..., 3:6])
+    half = 0.5 * delta
+    bubbles = left[..., 6:]
+    rdot0, rddot0 = _end_data(-half, left[..., 0:3], left[..., 3:6])
+    rdot1, rddot1 = _end_data(half, right[..., 0:3], right[..., 3:6])
     hh = h[..., None]
     data = [
-        jnp.zeros_like(delta),
-        hh * w0,
-        hh * hh * a0,
-        delta,
+        -half,
+        hh * rdot0,
+        hh * hh * rddot0,
+        half,
         hh * rdot1,
         hh * hh * rddot1,
     ]
@@ -360,10 +374,10 @@ def _segment_jacobian(z: Array) -> Array:
     """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule: `(n-1, 36, 22)`.
 
     The residuals depend on `z` through the 8 Hermite data of the segment
-    (`_segment_coefficients`), linear in the left key's unknowns and the bubbles,
-    and through `h`. So the nonlinear part is differentiated per node in the
-    9 inputs `(r, r', r'')` of `body_rates` (`_node_alpha_jacobian`) and per
-    segment in the 9 inputs `(delta, omega_1, alpha_1)` of the right-end data;
+    (`_segment_coefficients`), linear in the bubbles, and through `h`. So the
+    nonlinear part is differentiated per node in the 9 inputs `(r, r', r'')` of
+    `body_rates` (`_node_alpha_jacobian`) and per segment in the 9 inputs
+    `(rho, omega, alpha)` of each end's data (`_end_data`, `rho = -+delta / 2`);
     the rest is the basis at the nodes (constants) and small products. Forward
     mode over all 22 inputs at every node cost 66 ms for 999 segments, this 24 ms
     with a forward-mode node Jacobian and ~19 ms with `_node_alpha_jacobian`
@@ -373,14 +387,15 @@ def _segment_jacobian(z: Array) -> Array:
     phi = jnp.asarray(_basis_at_nodes(), z.dtype)  # (order d, node g, basis m)
     h = z[:, -1]
     hh = h[:, None]
-    w0, a0 = z[:, 0:3], z[:, 3:6]
-    w1, a1, delta = z[:, 12:15], z[:, 15:18], z[:, _Z_DELTA]
-    rdot1, rddot1 = _right_data(delta, w1, a1)
-    # d (rdot1, rddot1) / d (delta, w1, a1): (S, 6, 9)
-    dright = jax.vmap(jax.jacfwd(_right_end))(jnp.concatenate([delta, w1, a1], axis=-1))
+    rho, w, a = _ends(z)
+    rdot, rddot = _end_data(rho, w, a)
+    left, right = (rdot[0], rddot[0]), (rdot[1], rddot[1])
+    # d (rdot, rddot) / d (rho, omega, alpha) at each end: (S, 6, 9)
+    dend = jax.vmap(jax.jacfwd(_end))(jnp.concatenate([rho, w, a], axis=-1).reshape(-1, 9))
+    dleft, dright = dend.reshape(2, -1, 6, 9)
     # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
     scale = _per_order(h)  # (S, 3)
-    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, rdot1, rddot1)) * scale[:, None, :, None]
+    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, left, right)) * scale[:, None, :, None]
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys)  # (S, g, k, d, l): d alpha_k / d (r, r', r'')_d,l
@@ -394,12 +409,14 @@ def _segment_jacobian(z: Array) -> Array:
     def vec(a, b):  # (S, g, 3, 3) @ (S, 3)
         return jnp.einsum("sgkl,sl->sgk", a, b)
 
-    dr1 = dright[:, 0:3]  # d rdot1 / d (delta, w1, a1); it does not depend on a1
-    dr2 = dright[:, 3:6]
-    d_delta = g[3] + h4 * mat(g[4], dr1[..., 0:3]) + h4 * h4 * mat(g[5], dr2[..., 0:3])
-    d_w1 = h4 * mat(g[4], dr1[..., 3:6]) + h4 * h4 * mat(g[5], dr2[..., 3:6])
-    d_a1 = h4 * h4 * mat(g[5], dr2[..., 6:9])
-    # h: through the data (h w0, h^2 a0, h rdot1, h^2 rddot1) and the 1/h, 1/h^2 of
+    def end(d, v, acc, cols):  # the residuals along one end's (rho, omega, alpha) columns
+        return h4 * mat(g[v], d[:, 0:3, cols]) + h4 * h4 * mat(g[acc], d[:, 3:6, cols])
+
+    # rho = -+delta / 2 (`rdot` does not depend on `alpha`)
+    d_delta = 0.5 * (g[3] - g[0] + end(dright, 4, 5, slice(0, 3)) - end(dleft, 1, 2, slice(0, 3)))
+    d_w0, d_a0 = end(dleft, 1, 2, slice(3, 6)), end(dleft, 1, 2, slice(6, 9))
+    d_w1, d_a1 = end(dright, 4, 5, slice(3, 6)), end(dright, 4, 5, slice(6, 9))
+    # h: through the data (h rdot, h^2 rddot at both ends) and the 1/h, 1/h^2 of
     # the time derivatives at fixed data
     at_fixed_data = (
         -(
@@ -409,13 +426,13 @@ def _segment_jacobian(z: Array) -> Array:
         / hh[..., None]
     )
     d_h = (
-        vec(g[1], w0)
-        + vec(g[2], 2.0 * hh * a0)
-        + vec(g[4], rdot1)
-        + vec(g[5], 2.0 * hh * rddot1)
+        vec(g[1], left[0])
+        + vec(g[2], 2.0 * hh * left[1])
+        + vec(g[4], right[0])
+        + vec(g[5], 2.0 * hh * right[1])
         + at_fixed_data
     )
-    blocks = [h4 * g[1], h4 * h4 * g[2], g[6], g[7], d_w1, d_a1, d_delta, d_h[..., None]]
+    blocks = [d_w0, d_a0, g[6], g[7], d_w1, d_a1, d_delta, d_h[..., None]]
     dalpha = jnp.concatenate(blocks, axis=-1)  # (S, g, 3, 22), in the order of z
     sw = jnp.sqrt(hh * weights[None, :])[..., None]  # residual = sqrt(h w_g) alpha
     jac = sw[..., None] * dalpha
@@ -504,9 +521,21 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     return w.at[..., 0:3, 6:9].add(ra).at[..., 6:9, 0:3].add(jnp.swapaxes(ra, -1, -2))
 
 
-def _right_end(x: Array) -> Array:
-    """`(rdot1, rddot1)` `(6,)` from `(delta, omega_1, alpha_1)` `(9,)` (`_right_data`)."""
-    return jnp.concatenate(_right_data(x[0:3], x[3:6], x[6:9]))
+def _ends(z: Array) -> tuple[Array, Array, Array]:
+    """`(rho, omega, alpha)`, each `(2, S, 3)`, of the segments' two ends: `rho = -+delta
+    / 2` and the left and right keys' unknowns. Both ends as one array, so that each of
+    their computations (and its derivatives) is traced once: a jitted gradient of a sample
+    and `energy` through the fit of 8 keys compiled in 15.5-16.5 s against 21.1-21.6 s
+    with the ends apart (14.3-15.7 s in the chart at each segment's first key, whose left
+    end's data are linear; new processes, alternating)."""
+    half = 0.5 * z[:, _Z_DELTA]
+    rho = jnp.stack([-half, half])
+    return rho, jnp.stack([z[:, 0:3], z[:, 12:15]]), jnp.stack([z[:, 3:6], z[:, 15:18]])
+
+
+def _end(x: Array) -> Array:
+    """`(rdot, rddot)` `(6,)` from `(rho, omega, alpha)` `(9,)` (`_end_data`)."""
+    return jnp.concatenate(_end_data(x[0:3], x[3:6], x[6:9]))
 
 
 def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
@@ -522,8 +551,8 @@ def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
     s = jnp.sum(r * r, axis=-1)
     a, b, da, db = coefficients(s)
     k = _skew(r)
-    p = jnp.sum(r * v, axis=-1)[:, None, None]
-    c = [t[:, None, None] for t in (b, da, db)]
+    p = jnp.sum(r * v, axis=-1)[..., None, None]
+    c = [t[..., None, None] for t in (b, da, db)]
     d_v = _velocity_jacobian(r, v, k, k @ k, jnp.cross(r, v), p, *c)
     return d_v, (2.0 * db * s + b, a, b, da, db)
 
@@ -539,15 +568,18 @@ def _velocity_curvature(r: Array, lam: Array, coef: tuple[Array, ...]) -> Array:
     `_velocity_terms`, the segment Hessian took 2.6 s to compile, 1.85 s with these).
     """
     c3, _, b, da, db = coef
-    ll = jnp.sum(lam * r, axis=-1)[:, None, None]
+    ll = jnp.sum(lam * r, axis=-1)[..., None, None]
     w = jnp.cross(lam, r)
 
     def sym(p, q):
-        return p[:, :, None] * q[:, None, :] + q[:, :, None] * p[:, None, :]
+        return p[..., :, None] * q[..., None, :] + q[..., :, None] * p[..., None, :]
 
-    out = -2.0 * da[:, None, None] * sym(r, w) - c3[:, None, None] * sym(r, lam)
-    out = out + 2.0 * db[:, None, None] * ll * sym(r, r)  # 4 b' L r r^T
-    return out + 2.0 * (b[:, None, None] * ll) * jnp.eye(3, dtype=r.dtype)
+    def e(c):
+        return c[..., None, None]
+
+    out = -2.0 * e(da) * sym(r, w) - e(c3) * sym(r, lam)
+    out = out + 2.0 * e(db) * ll * sym(r, r)  # 4 b' L r r^T
+    return out + 2.0 * (e(b) * ll) * jnp.eye(3, dtype=r.dtype)
 
 
 def _inverse_right_jacobian(delta: Array) -> Array:
@@ -558,18 +590,19 @@ def _inverse_right_jacobian(delta: Array) -> Array:
     return jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
 
 
-def _right_jacobian(delta: Array, rdot1: Array) -> tuple[Array, Array, tuple[Array, ...]]:
-    """`D = J_r(delta)^-1` and `d (rdot1, rddot1) / d (omega_1, alpha_1)` `(S, 6, 6)`.
+def _end_jacobian(rho: Array, rdot: Array) -> tuple[Array, Array, tuple[Array, ...]]:
+    """`D = J_r(rho)^-1` and `d (rdot, rddot) / d (omega, alpha)` `(..., 6, 6)` at
+    segments' ends `r = rho` `(..., 3)`.
 
-    `rdot1 = D omega_1` and `rddot1 = D (alpha_1 - C(rdot1))` with `C` the
-    acceleration of `Exp(r)` at `(r, r', r'') = (delta, rdot1, 0)` (`_right_data`), so
-    the blocks are `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` (`_velocity_terms`,
-    whose coefficients are returned for `_velocity_curvature`). (Forward mode over
-    `(delta, omega_1, alpha_1)` took 0.9 s of the fit's compilation; the `delta`
-    columns serve only `_segment_jacobian`.)
+    `rdot = D omega` and `rddot = D (alpha - C(rdot))` with `C` the acceleration of
+    `Exp(r)` at `(r, r', r'') = (rho, rdot, 0)` (`_end_data`), so the blocks are
+    `[[D, 0], [-D A_v D, D]]`, `A_v = dC / d r'` (`_velocity_terms`, whose
+    coefficients are returned for `_velocity_curvature`). (Forward mode over
+    `(rho, omega, alpha)` took 0.9 s of the fit's compilation; the `rho` columns serve
+    only `_segment_jacobian`.)
     """
-    d = _inverse_right_jacobian(delta)
-    a_v, coef = _velocity_terms(delta, rdot1)
+    d = _inverse_right_jacobian(rho)
+    a_v, coef = _velocity_terms(rho, rdot)
     zero = jnp.zeros_like(d)
     top = jnp.concatenate([d, zero], axis=-1)
     bottom = jnp.concatenate([-d @ a_v @ d, d], axis=-1)
@@ -606,12 +639,13 @@ def _from_nodes(basis, factor: Array, grad_y: Array) -> Array:
     return jnp.einsum("dgm,sgdl->sml", jnp.asarray(basis, grad_y.dtype), scaled)
 
 
-def _hermite_data(z: Array, rdot1: Array, rddot1: Array) -> Array:
-    """The 8 data `(S, 8, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives."""
+def _hermite_data(z: Array, left: tuple[Array, Array], right: tuple[Array, Array]) -> Array:
+    """The 8 data `(S, 8, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
+    from the `(rdot, rddot)` of its ends (`_end_data`)."""
     hh = z[:, -1:]
-    w0, a0, b0, b1, delta = z[:, 0:3], z[:, 3:6], z[:, 6:9], z[:, 9:12], z[:, _Z_DELTA]
-    data = [jnp.zeros_like(w0), hh * w0, hh * hh * a0, delta, hh * rdot1, hh * hh * rddot1, b0, b1]
-    return jnp.stack(data, axis=1)
+    b0, b1, half = z[:, 6:9], z[:, 9:12], 0.5 * z[:, _Z_DELTA]
+    ends = [hh * left[0], hh * hh * left[1], half, hh * right[0], hh * hh * right[1]]
+    return jnp.stack([-half, *ends, b0, b1], axis=1)
 
 
 def _segment_gradient(z: Array) -> tuple[Array, Array]:
@@ -620,8 +654,8 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
 
     `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the 8
     data of the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h`
-    per u-derivative), then to the unknowns: the left key's directly (`h`, `h^2`,
-    1), the right key's through the vector-Jacobian product of `_right_data`. At
+    per u-derivative), then to the unknowns: the bubbles directly, each key's `omega`
+    and `alpha` through the vector-Jacobian product of its end's `_end_data`. At
     999 segments (alternating runs): 3.9 ms against 5.6 with the right end's
     Jacobian `(6, 9)` by forward mode and the per-node `dy / d unknowns` of the
     Hessian; reverse mode through `_node_alpha` instead of the node Jacobian: 4.4
@@ -632,24 +666,25 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     h = z[:, -1]
     hh = h[:, None]
-    delta = z[:, _Z_DELTA]
-    (rdot1, rddot1), right_vjp = jax.vjp(
-        lambda w, a: _right_data(delta, w, a), z[:, 12:15], z[:, 15:18]
-    )
+    rho, w, a = _ends(z)
+    (rdot, rddot), end_vjp = jax.vjp(lambda w, a: _end_data(rho, w, a), w, a)
     basis = _basis_at_nodes()
-    scale, y = _node_values(z, basis, _hermite_data(z, rdot1, rddot1))
+    scale, y = _node_values(z, basis, _hermite_data(z, (rdot[0], rddot[0]), (rdot[1], rddot[1])))
     ys = y.reshape(*y.shape[:2], 9)
     sw2 = hh * weights[None, :]  # s_g^2
     alpha, grad_y = _node_alpha_gradient(ys, sw2)
     gd = _from_nodes(basis, scale, grad_y.reshape(y.shape))  # dE / d data
-    g_w1, g_a1 = right_vjp((hh * gd[:, 4], hh * hh * gd[:, 5]))
+    h3 = h[:, None, None]
+    g_w, g_a = end_vjp(
+        ((h3 * gd[:, (1, 4)]).swapaxes(0, 1), (h3 * h3 * gd[:, (2, 5)]).swapaxes(0, 1))
+    )
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
-    grad = [hh * gd[:, 1], hh * hh * gd[:, 2], gd[:, 6], gd[:, 7], g_w1, g_a1]
+    grad = [g_w[0], g_a[0], gd[:, 6], gd[:, 7], g_w[1], g_a[1]]
     return res, jnp.concatenate(grad, axis=-1)
 
 
 # The Hermite data that the unknowns enter (`_hermite_data`), in the order of the unknowns:
-# h omega_0, h^2 alpha_0, the bubbles, then h rdot1 and h^2 rddot1 (the right key's).
+# h rdot0 and h^2 rddot0 (the left key's), the bubbles, then h rdot1 and h^2 rddot1.
 _UNKNOWN_DATA = (1, 2, 6, 7, 4, 5)
 
 
@@ -702,17 +737,16 @@ def _segment_hessian(
 
     With `y_g = (r, r', r'')` at node `g`, linear in the 6 Hermite data `D` of the
     unknowns (`y_g = P_g D`, `P_g = phi^(d)(u_g) h^-d x I_3`), and `D` linear in the
-    unknowns except through the right-end data `rho = _right_end(delta, omega_1,
-    alpha_1)`:
+    bubbles, the keys' `omega` and `alpha` entering through each end's data
+    `rho = _end(-+delta / 2, omega, alpha)`:
     `d2E/dD2 = sum_g P_g^T (s_g^2 A_g^T A_g + W_g) P_g`, where `A_g = d alpha / d y`
     at `y_g`, `s_g^2 = h w_g`, `W_g` the Hessian of `l_g . alpha(y)` with
     `l_g = s_g^2 alpha_g` (`_node_alpha_hessian`); then `T^T (d2E/dD2) T` with
-    `T = dD / d unknowns` (diagonal `h`, `h^2`, 1 on the left key's, `h`, `h^2`
-    times `_right_jacobian` on the right key's), plus `sum_i mu_i d2 rho_i`,
-    `mu = dE / d rho`. Since `P_g` is a Kronecker product with constant basis
-    values, the sum over nodes is one matrix product of the scaled node
-    curvatures `(S x 9, order x 9)` with the constant `_basis_products`
-    `(order x 9, 36)`: 999 segments at 8 nodes, alternating runs, ~12 ms against
+    `T = dD / d unknowns` (`h`, `h^2` times `_end_jacobian` at either key, 1 on the
+    bubbles), plus `sum_i mu_i d2 rho_i`, `mu = dE / d rho`. Since `P_g` is a
+    Kronecker product with constant basis values, the sum over nodes is one matrix
+    product of the scaled node curvatures `(S x 9, order x 9)` with the constant
+    `_basis_products` `(order x 9, 36)`: 999 segments at 8 nodes, alternating runs, ~12 ms against
     ~23 for the per-node products with the unknowns' `M_g` (Kronecker on the left
     key's, dense on the right's), which themselves had been 44-47 against 60 ms
     with a dense `M_g`.
@@ -733,10 +767,10 @@ def _segment_hessian(
     s_count = z.shape[0]
     h = z[:, -1]
     hh = h[:, None]
-    delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
-    rdot1, rddot1 = _right_data(delta, w1, a1)
-    dmat, dright, coef_c = _right_jacobian(delta, rdot1)
-    data = _hermite_data(z, rdot1, rddot1)
+    rho, w, a = _ends(z)
+    rdot, rddot = _end_data(rho, w, a)
+    dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
+    data = _hermite_data(z, (rdot[0], rddot[0]), (rdot[1], rddot[1]))
     scale, y = _node_values(z, basis, data)
     ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
@@ -747,34 +781,34 @@ def _segment_hessian(
     curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
     curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
     gd = _from_nodes(basis, scale, grad_y)  # dE / d data
-    mu = jnp.concatenate([hh * gd[:, 4], hh * hh * gd[:, 5]], axis=-1)  # dE / d rho
+    # dE / d rho at either end, (2, S, 6)
+    h3 = h[:, None, None]
+    mu = jnp.concatenate([h3 * gd[:, (1, 4)], h3 * h3 * gd[:, (2, 5)]], axis=-1).swapaxes(0, 1)
     if dtheta is not None:
         tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
-    # to the unknowns
-    t_left = jnp.repeat(jnp.stack([h, h * h, jnp.ones_like(h), jnp.ones_like(h)], -1), 3, -1)
-    t_right = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None] * dright  # (S, 6, 6)
-    h_ll = hd[:, :12, :12] * t_left[:, :, None] * t_left[:, None, :]
-    h_lr = t_left[:, :, None] * (hd[:, :12, 12:] @ t_right)
-    h_rr = jnp.swapaxes(t_right, -1, -2) @ hd[:, 12:, 12:] @ t_right
-    hess = jnp.concatenate(
-        [
-            jnp.concatenate([h_ll, h_lr], axis=-1),
-            jnp.concatenate([jnp.swapaxes(h_lr, -1, -2), h_rr], axis=-1),
-        ],
-        axis=-2,
-    )
-    # mu . rho: rdot1 = D omega_1 with D = J_r(delta)^-1 is linear, and rddot1 =
-    # D (alpha_1 - C(rdot1, rdot1)) with C quadratic in rdot1 (`_right_data`), so only
-    # the omega_1 block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
-    # `_velocity_curvature` at (delta, rdot1, 0). (`jax.hessian` of `_right_end` here
+    # to the unknowns: T = diag(T_0, I, T_1), T_k = diag(h, h^2) d rho / d (omega, alpha)
+    per = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None]
+    t0, t1 = per * dend  # (S, 6, 6) each
+    cols = [hd[:, :, 0:6] @ t0, hd[:, :, 6:12], hd[:, :, 12:18] @ t1]
+    hd = jnp.concatenate(cols, axis=-1)
+    rows = [
+        jnp.swapaxes(t0, -1, -2) @ hd[:, 0:6],
+        hd[:, 6:12],
+        jnp.swapaxes(t1, -1, -2) @ hd[:, 12:18],
+    ]
+    hess = jnp.concatenate(rows, axis=-2)
+    # mu . rho: rdot = D omega with D = J_r(rho)^-1 is linear, and rddot =
+    # D (alpha - C(rdot, rdot)) with C quadratic in rdot (`_end_data`), so only
+    # each end's omega block has curvature: -D^T d2(lam' . C)/dv2 D with lam' = D^T mu_2,
+    # `_velocity_curvature` at (rho, rdot, 0). (`jax.hessian` of `_end` here
     # took 7 s to compile.)
-    lam_c = jnp.einsum("slk,sl->sk", dmat, mu[:, 3:6])
-    w_c = _velocity_curvature(delta, lam_c, coef_c)
-    h_rho = -jnp.einsum("slp,slm,smq->spq", dmat, w_c, dmat)
-    hess = hess.at[:, 12:15, 12:15].add(h_rho)
+    lam_c = jnp.einsum("eslk,esl->esk", dmat, mu[..., 3:6])
+    w_c = _velocity_curvature(rho, lam_c, coef_c)
+    h_rho = -jnp.einsum("eslp,eslm,esmq->espq", dmat, w_c, dmat)
+    hess = hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, 12:15, 12:15].add(h_rho[1])
     return hess if dtheta is None else (hess, tangent)
 
 
@@ -783,24 +817,24 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
     unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
     differentiated: the node values `y_g = P_g D` move with the data `D` and with the
     `h^-d` of `P_g`, the node gradients by the node curvatures `d2E / d y_g^2`, the
-    weights `s_g^2 = h w_g` by `dh / h`; the right key's data `rho = _right_data(delta,
-    omega_1, alpha_1)` and the transposed Jacobian of `rho` by forward mode in `delta`;
-    `gd = dE / d D` and `mu = dE / d rho` as the Hessian has them).
+    weights `s_g^2 = h w_g` by `dh / h`; each end's data `_end_data(-+delta / 2, omega,
+    alpha)` and the transposed Jacobian of them by forward mode in `delta`; `gd = dE / d
+    D` and `mu = dE / d rho` (per end) as the Hessian has them).
     """
     s_count, order = grad_y.shape[:2]
     h = z[:, -1]
     hh = h[:, None]
-    ddelta, dh = dtheta[:, 0:3], dtheta[:, 3]
+    dhalf, dh = 0.5 * dtheta[:, 0:3], dtheta[:, 3]
     dhh = dh[:, None]
-    delta, w1, a1 = z[:, _Z_DELTA], z[:, 12:15], z[:, 15:18]
-    (rdot1, rddot1), (drdot1, drddot1) = jax.jvp(
-        lambda d: _right_data(d, w1, a1), (delta,), (ddelta,)
-    )
-    w0, a0 = z[:, 0:3], z[:, 3:6]
-    zero = jnp.zeros_like(w0)
-    ddata = [zero, dhh * w0, 2.0 * hh * dhh * a0, ddelta, dhh * rdot1 + hh * drdot1]
-    ddata += [2.0 * hh * dhh * rddot1 + hh * hh * drddot1, zero, zero]
-    ddata = jnp.stack(ddata, axis=1)  # (S, 8, 3)
+    rho, w, a = _ends(z)
+    drho = jnp.stack([-dhalf, dhalf])
+    (rdot, rddot), (drdot, drddot) = jax.jvp(lambda r: _end_data(r, w, a), (rho,), (drho,))
+    ddata = [
+        (drho[e], dhh * rdot[e] + hh * drdot[e], 2.0 * hh * dhh * rddot[e] + hh * hh * drddot[e])
+        for e in (0, 1)
+    ]
+    zero = jnp.zeros_like(dhalf)
+    ddata = jnp.stack([*ddata[0], *ddata[1], zero, zero], axis=1)  # (S, 8, 3)
     # the factors h^-d: d h^-d = -d (dh / h) h^-d
     rel = dh / h
     dscale = scale * (-jnp.arange(3, dtype=z.dtype)[None, :] * rel[:, None])
@@ -808,15 +842,21 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
     dgy = jnp.einsum("sgij,sgj->sgi", curv, dy.reshape(s_count, order, 9))
     dgy = dgy.reshape(grad_y.shape) + rel[:, None, None, None] * grad_y
     dgd = _from_nodes(basis, dscale, grad_y) + _from_nodes(basis, scale, dgy)
-    dmu = (dhh * gd[:, 4] + hh * dgd[:, 4], 2.0 * hh * dhh * gd[:, 5] + hh * hh * dgd[:, 5])
+    k1, k2 = (1, 4), (2, 5)
+    h3, dh3 = h[:, None, None], dh[:, None, None]
+    dmu = (
+        dh3 * gd[:, k1] + h3 * dgd[:, k1],
+        2.0 * h3 * dh3 * gd[:, k2] + h3 * h3 * dgd[:, k2],
+    )
+    dmu = tuple(d.swapaxes(0, 1) for d in dmu)  # (2, S, 3) each
 
-    def right_vjp(d, m):  # (dE / d omega_1, dE / d alpha_1) = J_rho(d)^T m
-        return jax.vjp(lambda w, a: _right_data(d, w, a), w1, a1)[1](m)
+    def end_vjp(r, m):  # (dE / d omega, dE / d alpha) = J_rho(r)^T m at both ends
+        return jax.vjp(lambda w, a: _end_data(r, w, a), w, a)[1](m)
 
-    dright = jax.jvp(right_vjp, (delta, (mu[:, 0:3], mu[:, 3:6])), (ddelta, dmu))[1]
-    tangent = [dhh * gd[:, 1] + hh * dgd[:, 1], 2.0 * hh * dhh * gd[:, 2] + hh * hh * dgd[:, 2]]
-    tangent += [dgd[:, 6], dgd[:, 7], *dright]
-    return jnp.concatenate(tangent, axis=-1)
+    tangent = jax.jvp(end_vjp, (rho, (mu[..., 0:3], mu[..., 3:6])), (drho, dmu))[1]
+    tangent = [(tangent[0][e], tangent[1][e]) for e in (0, 1)]
+    out = [*tangent[0], dgd[:, 6], dgd[:, 7], *tangent[1]]
+    return jnp.concatenate(out, axis=-1)
 
 
 @jax.custom_jvp
@@ -1215,14 +1255,18 @@ def _implicit_jvp(primals, tangents):
 class MinimalAcceleration(AbstractCurve):
     """The interpolating curve of least angular acceleration; see `fit_minimal_acceleration`.
 
-    **Fields:** `times`, `keys`; `coefficients` `(n-1, 8, 3)`: `r(u)` per segment
-    (rotation vector, power basis); `velocities`, `accelerations` `(n, 3)`: body
-    angular velocity and acceleration at the keys; `result`: an
-    `optimistix.RESULTS`; `stats`: the solver's statistics (e.g. `num_steps`).
+    **Fields:** `times`, `keys`; `bases` `(n-1, 4)`: each segment's chart, the midpoint
+    `q_i Exp(delta_i / 2)` of its key step `delta_i = Log(q_i^-1 q_i+1)`; `coefficients`
+    `(n-1, 8, 3)`: `r(u)` per segment in that chart, `q = bases_i Exp(r(u))` (rotation
+    vector, power basis, `r(0) = -delta_i / 2`, `r(1) = delta_i / 2`); `velocities`,
+    `accelerations` `(n, 3)`: body angular velocity and acceleration at the keys;
+    `result`: an `optimistix.RESULTS`; `stats`: the solver's statistics (e.g.
+    `num_steps`).
     """
 
     times: Float[Array, " n"]
     keys: Float[Array, "n 4"]
+    bases: Float[Array, "n-1 4"]
     coefficients: Float[Array, "n-1 deg 3"]
     velocities: Float[Array, "n 3"]
     accelerations: Float[Array, "n 3"]
@@ -1231,12 +1275,12 @@ class MinimalAcceleration(AbstractCurve):
 
     def _segment(self, i, u):
         r, _, _ = _poly(self.coefficients[i], u)
-        return _mul(self.keys[i], _exp_rv(r))
+        return _mul(self.bases[i], _exp_rv(r))
 
     def _body_rates(self, t: Array) -> tuple[Array, Array, Array]:
         """`q`, body `omega` and `omega'` at `t` in closed form (`_so3.body_rates`).
 
-        `q = q_i Exp(r(u))` has the body rates of `Exp(r)`: `omega = J_r(r) r'`.
+        `q = bases_i Exp(r(u))` has the body rates of `Exp(r)`: `omega = J_r(r) r'`.
         Outside the time range the curve holds its end orientation: zero rates.
         """
         i, u = self._locate(t)
@@ -1245,7 +1289,7 @@ class MinimalAcceleration(AbstractCurve):
         omega, alpha = body_rates(r, dr / h, ddr / (h * h))
         inside = ((t >= self.times[0]) & (t <= self.times[-1]))[..., None]
         zero = jnp.zeros_like(omega)
-        q = _mul(self.keys[i], _exp_rv(r))
+        q = _mul(self.bases[i], _exp_rv(r))
         return q, jnp.where(inside, omega, zero), jnp.where(inside, alpha, zero)
 
     # Closed forms rather than the base class's `jax.jvp` through `q(t)` (equal to
@@ -1733,10 +1777,11 @@ def _glued(curves: list, starts: list[int], glues: list[int], unsolved: list[boo
     n = starts[-1] + curves[-1].keys.shape[0]
     lo, hi = [0, *glues], [*glues, n]
     keys = [np.asarray(c.keys) for c in curves]
+    bases = [np.asarray(c.bases) for c in curves]
     for j in range(1, len(curves)):  # each window's keys are sign-continuous on their own
         g = lo[j]
         if np.dot(keys[j - 1][g - starts[j - 1]], keys[j][g - starts[j]]) < 0:
-            keys[j] = -keys[j]
+            keys[j], bases[j] = -keys[j], -bases[j]
 
     def glue(parts, segments=False):
         end = [h - (segments and j == len(curves) - 1) for j, h in enumerate(hi)]
@@ -1767,6 +1812,7 @@ def _glued(curves: list, starts: list[int], glues: list[int], unsolved: list[boo
     curve = MinimalAcceleration(
         jnp.asarray(times),
         jnp.asarray(glue(keys)),
+        jnp.asarray(glue(bases, segments=True)),
         jnp.asarray(glue(field["coefficients"], segments=True)),
         jnp.asarray(velocities),
         jnp.asarray(accelerations),
@@ -1965,6 +2011,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
     return MinimalAcceleration(
         times,
         keys,
+        _mul(keys[:-1], _exp_rv(0.5 * problem.deltas)),
         problem.coefficients(x),
         x[:, 0:3],
         x[:, 3:6],
@@ -1978,7 +2025,7 @@ def _warm_start(problem: _Problem) -> Array:
 
     With `d_i = Log(q_i^-1 q_i+1)` and `J_i = J_r(d_i)`, segment `i` as `q_i Exp(r(u))`
     with `r` cubic, `r(0) = 0`, `r(1) = d_i` and end rates `m_i`, `J_i^-1 m_i+1` (the
-    body rates at its keys, `_right_data`) has the acceleration `r''(0) / h_i^2` at key
+    body rates at its keys, `_end_data`) has the acceleration `r''(0) / h_i^2` at key
     `i` and `J_i r''(1) / h_i^2 + C_i` at key `i+1`, `C_i` the curvature term of
     `_so3.body_rates` (quadratic in the rates). Dropping `C`, the curve is C2 at key
     `i` when

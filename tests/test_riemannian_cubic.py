@@ -1,0 +1,146 @@
+"""The fit against the exact optimum: Riemannian cubics solved by multiple shooting.
+
+The minimiser of `J = integral |omega'|^2 dt` through the keys satisfies, inside every
+segment, `omega'' + omega x omega' = c_i` (a constant per segment: the Euler-Lagrange
+equation `omega''' + omega x omega'' = 0` integrated once), with `q` following
+`q' = q (0, omega) / 2` and `omega`, `omega'` continuous at the keys. Here that
+boundary-value problem is solved on its own: each segment integrated from its key by
+fourth-order Runge-Kutta (800 steps), the unknowns `(omega_k, omega'_k, c_i)` found by
+Newton's method on the shooting conditions (reach the next key, continuous `omega` and
+`omega'`, the end conditions). Nothing of quatjax's curve enters but the start of
+Newton's iteration; the solution is checked by its own residuals and by halving the
+step.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from quatjax import splines as qs
+
+from .test_splines import walk
+
+STEPS = 800  # Runge-Kutta steps per segment
+
+
+def _hamilton(p, q):
+    w1, v1, w2, v2 = p[0], p[1:], q[0], q[1:]
+    return jnp.concatenate([(w1 * w2 - v1 @ v2)[None], w1 * v2 + w2 * v1 + jnp.cross(v1, v2)])
+
+
+def _rhs(x, c):
+    """`(q, omega, omega', J)'` of the Euler-Lagrange flow with the constant `c`."""
+    q, w, d = x[0:4], x[4:7], x[7:10]
+    dq = 0.5 * _hamilton(q, jnp.concatenate([jnp.zeros(1), w]))
+    return jnp.concatenate([dq, d, c - jnp.cross(w, d), (d @ d)[None]])
+
+
+def _segment(q0, w0, d0, c, h, steps):
+    x0 = jnp.concatenate([q0, w0, d0, jnp.zeros(1)])
+    dt = h / steps
+
+    def step(x, _):
+        k1 = _rhs(x, c)
+        k2 = _rhs(x + 0.5 * dt * k1, c)
+        k3 = _rhs(x + 0.5 * dt * k2, c)
+        k4 = _rhs(x + dt * k3, c)
+        return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
+
+    return jax.lax.scan(step, x0, None, length=steps)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "natural"))
+def _shooting(u, times, keys, ends, steps, natural):
+    """The shooting conditions `(9 (n-1) + 6,)` at the unknowns `u = (omega, omega', c)`
+    (body frame), and `J` of the integrated curve."""
+    n = times.shape[0]
+    w, d, c = u[: 3 * n].reshape(n, 3), u[3 * n : 6 * n].reshape(n, 3), u[6 * n :].reshape(-1, 3)
+    run = functools.partial(_segment, steps=steps)
+    x = jax.vmap(run)(keys[:-1], w[:-1], d[:-1], c, jnp.diff(times))
+    rel = jax.vmap(_hamilton)(keys[1:] * jnp.array([1.0, -1, -1, -1]), x[:, 0:4])
+    rel = rel / jnp.linalg.norm(rel, axis=-1, keepdims=True)
+    res = [2.0 * jnp.sign(rel[:, :1]) * rel[:, 1:], x[:, 4:7] - w[1:], x[:, 7:10] - d[1:]]
+    res += [d[:1], d[-1:]] if natural else [w[:1] - ends[0], w[-1:] - ends[1]]
+    return jnp.concatenate([r.reshape(-1) for r in res]), jnp.sum(x[:, 10])
+
+
+_shooting_jacobian = jax.jit(
+    jax.jacfwd(lambda *a, **k: _shooting(*a, **k)[0]), static_argnames=("steps", "natural")
+)
+
+
+def riemannian_cubic(times, keys, start, ends=None, steps=STEPS):
+    """Newton's method on the shooting conditions from `start = (omega, omega', c)`:
+    the unknowns, the largest condition left and `J`."""
+    times, keys = jnp.asarray(times), jnp.asarray(keys)
+    natural = ends is None
+    ends = jnp.zeros((2, 3)) if natural else jnp.asarray(ends)
+    u = jnp.asarray(np.concatenate([np.ravel(s) for s in start]))
+    for _ in range(30):
+        r, _ = _shooting(u, times, keys, ends, steps, natural)
+        jac = _shooting_jacobian(u, times, keys, ends, steps=steps, natural=natural)
+        du = np.linalg.solve(np.asarray(jac), -np.asarray(r))
+        u = u + du
+        if np.abs(du).max() < 1e-12 * (1.0 + np.abs(u).max()):
+            break
+    r, j = _shooting(u, times, keys, ends, steps, natural)
+    return np.asarray(u), float(np.abs(r).max()), float(j)
+
+
+def _start(curve, times):
+    """Newton's start from the fit: its rates at the keys, `c_i` at the segments' middles."""
+    t = jnp.asarray(times)
+    mid = 0.5 * (t[1:] + t[:-1])
+    body = functools.partial(curve.angular_acceleration, frame="body")
+    jerk = jax.vmap(jax.jacfwd(body))(mid)
+    c = jerk + jnp.cross(curve.angular_velocity(mid, frame="body"), body(mid))
+    return curve.angular_velocity(t, frame="body"), body(t), c
+
+
+# (keys, step in degrees, seed, clamped ends, bound on J's excess over the optimum,
+# measured 7.5e-10, 8.9e-7, 1.8e-5, 2.5e-8 and 1.7e-6; before the fit's segments took
+# their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4, 4.0e-8, 6.3e-5)
+CASES = [
+    (6, 60, 0, False, 3e-9),
+    (6, 150, 0, False, 3e-6),
+    (6, 175, 0, False, 5e-5),
+    (12, 60, 0, True, 1e-7),
+    (6, 150, 0, True, 5e-6),
+]
+
+
+@pytest.mark.parametrize(("n", "step", "seed", "clamped", "bound"), CASES)
+def test_fit_is_within_its_bound_of_the_riemannian_cubic(n, step, seed, clamped, bound):
+    times, keys = walk(n, step, seed=seed)
+    ends, kwargs = None, {}
+    if clamped:
+        v = np.random.default_rng(seed + 100).normal(size=(2, 3))
+        kwargs = dict(start_velocity=v[0], end_velocity=v[1])
+        to_body = Rotation.from_quat(keys[[0, -1]], scalar_first=True).inv()
+        ends = to_body.apply(v)
+    curve = qs.fit_minimal_acceleration(times, keys, **kwargs)
+    u, left, j_true = riemannian_cubic(times, curve.keys, _start(curve, times), ends)
+    assert left < 1e-12, left  # the shooting conditions hold
+    j_fit = float(qs.energy(curve, order=32))
+    excess = (j_fit - j_true) / j_true
+    # the optimum is the least J over C2 curves through the keys, the fit one of them
+    assert -1e-12 < excess < bound, excess
+    # the rates at the keys agree with the optimum's (~sqrt of J's excess, measured)
+    w = np.asarray(curve.angular_velocity(times, frame="body"))
+    scale = np.abs(w).max()
+    assert np.abs(w - u[: 3 * n].reshape(n, 3)).max() < 30 * np.sqrt(bound) * scale
+
+
+def test_shooting_is_accurate_to_its_step():
+    """The oracle's own error: halving the Runge-Kutta step moves `J` by < 1e-11."""
+    times, keys = walk(6, 150, seed=0)
+    curve = qs.fit_minimal_acceleration(times, keys)
+    start = _start(curve, times)
+    _, _, j = riemannian_cubic(times, curve.keys, start)
+    _, left, j_fine = riemannian_cubic(times, curve.keys, start, steps=2 * STEPS)
+    assert left < 1e-12
+    assert abs(j - j_fine) < 1e-11 * j_fine, (j, j_fine)
