@@ -2036,7 +2036,10 @@ def _warm_start(problem: _Problem) -> Array:
     the scalar spline's slope equations (natural ends drop the missing side; a clamped
     end reads `m = omega`): a block-tridiagonal 3 x 3 solve, O(n). `omega_i = m_i`,
     `alpha_i` the cubic's acceleration at the key; bubbles start at zero. For keys
-    about one axis this is the optimum itself.
+    about one axis this is the optimum itself. (The cubic is written in the chart at
+    each segment's first key; the fit's segments, in the chart at the middle of the key
+    step, take only these key rates. The measurements below were made before that
+    change of the fit's chart.)
     """
     # Measured against the start before (the same slope equations with the rotations
     # R_i = Exp(d_i) in place of J_i^-1 and R_i^T in place of J_i, which had itself
