@@ -110,6 +110,7 @@ LONGEST_FIRST = (
     "tests/test_shapes.py",
     "tests/test_oracles.py",
     "notebooks/06_motion_capture.ipynb",
+    "tests/test_riemannian_cubic.py",
     "notebooks/08_quaternion_julia_sets.ipynb",
     "tests/test_elementary.py",
 )
