@@ -102,8 +102,8 @@ def _start(curve, times):
 
 
 # (keys, step in degrees, seed, clamped ends, bound on J's excess over the optimum,
-# measured 7.5e-10, 8.9e-7, 1.8e-5, 2.5e-8 and 1.7e-6; before the fit's segments took
-# their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4, 4.0e-8, 6.3e-5)
+# measured 7.5e-10, 8.9e-7, 1.8e-5, 3.4e-8 and 2.1e-6; before the fit's segments took
+# their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4, 2.5e-8, 6.3e-5)
 CASES = [
     (6, 60, 0, False, 3e-9),
     (6, 150, 0, False, 3e-6),
@@ -129,10 +129,11 @@ def test_fit_is_within_its_bound_of_the_riemannian_cubic(n, step, seed, clamped,
     excess = (j_fit - j_true) / j_true
     # the optimum is the least J over C2 curves through the keys, the fit one of them
     assert -1e-12 < excess < bound, excess
-    # the rates at the keys agree with the optimum's (~sqrt of J's excess, measured)
+    # the rates at the keys agree with the optimum's, to ~sqrt of J's excess (measured
+    # 0.2-0.4 sqrt(excess) relative to the largest rate: 4.3e-6 to 1.5e-3)
     w = np.asarray(curve.angular_velocity(times, frame="body"))
     scale = np.abs(w).max()
-    assert np.abs(w - u[: 3 * n].reshape(n, 3)).max() < 30 * np.sqrt(bound) * scale
+    assert np.abs(w - u[: 3 * n].reshape(n, 3)).max() < np.sqrt(bound) * scale
 
 
 def test_shooting_is_accurate_to_its_step():
