@@ -389,13 +389,12 @@ def _segment_jacobian(z: Array) -> Array:
     hh = h[:, None]
     rho, w, a = _ends(z)
     rdot, rddot = _end_data(rho, w, a)
-    left, right = (rdot[0], rddot[0]), (rdot[1], rddot[1])
     # d (rdot, rddot) / d (rho, omega, alpha) at each end: (S, 6, 9)
     dend = jax.vmap(jax.jacfwd(_end))(jnp.concatenate([rho, w, a], axis=-1).reshape(-1, 9))
     dleft, dright = dend.reshape(2, -1, 6, 9)
     # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
     scale = _per_order(h)  # (S, 3)
-    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, left, right)) * scale[:, None, :, None]
+    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, rdot, rddot)) * scale[:, None, :, None]
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys)  # (S, g, k, d, l): d alpha_k / d (r, r', r'')_d,l
@@ -426,10 +425,10 @@ def _segment_jacobian(z: Array) -> Array:
         / hh[..., None]
     )
     d_h = (
-        vec(g[1], left[0])
-        + vec(g[2], 2.0 * hh * left[1])
-        + vec(g[4], right[0])
-        + vec(g[5], 2.0 * hh * right[1])
+        vec(g[1], rdot[0])
+        + vec(g[2], 2.0 * hh * rddot[0])
+        + vec(g[4], rdot[1])
+        + vec(g[5], 2.0 * hh * rddot[1])
         + at_fixed_data
     )
     blocks = [d_w0, d_a0, g[6], g[7], d_w1, d_a1, d_delta, d_h[..., None]]
@@ -639,12 +638,12 @@ def _from_nodes(basis, factor: Array, grad_y: Array) -> Array:
     return jnp.einsum("dgm,sgdl->sml", jnp.asarray(basis, grad_y.dtype), scaled)
 
 
-def _hermite_data(z: Array, left: tuple[Array, Array], right: tuple[Array, Array]) -> Array:
+def _hermite_data(z: Array, rdot: Array, rddot: Array) -> Array:
     """The 8 data `(S, 8, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
-    from the `(rdot, rddot)` of its ends (`_end_data`)."""
+    from `rdot`, `rddot` `(2, S, 3)` at its two ends (`_end_data` of `_ends`)."""
     hh = z[:, -1:]
     b0, b1, half = z[:, 6:9], z[:, 9:12], 0.5 * z[:, _Z_DELTA]
-    ends = [hh * left[0], hh * hh * left[1], half, hh * right[0], hh * hh * right[1]]
+    ends = [hh * rdot[0], hh * hh * rddot[0], half, hh * rdot[1], hh * hh * rddot[1]]
     return jnp.stack([-half, *ends, b0, b1], axis=1)
 
 
@@ -669,7 +668,7 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     rho, w, a = _ends(z)
     (rdot, rddot), end_vjp = jax.vjp(lambda w, a: _end_data(rho, w, a), w, a)
     basis = _basis_at_nodes()
-    scale, y = _node_values(z, basis, _hermite_data(z, (rdot[0], rddot[0]), (rdot[1], rddot[1])))
+    scale, y = _node_values(z, basis, _hermite_data(z, rdot, rddot))
     ys = y.reshape(*y.shape[:2], 9)
     sw2 = hh * weights[None, :]  # s_g^2
     alpha, grad_y = _node_alpha_gradient(ys, sw2)
@@ -770,7 +769,7 @@ def _segment_hessian(
     rho, w, a = _ends(z)
     rdot, rddot = _end_data(rho, w, a)
     dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
-    data = _hermite_data(z, (rdot[0], rddot[0]), (rdot[1], rddot[1]))
+    data = _hermite_data(z, rdot, rddot)
     scale, y = _node_values(z, basis, data)
     ys = y.reshape(s_count, order, 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
