@@ -16,6 +16,7 @@ import pytest
 
 import quatjax as qj
 from quatjax import splines as qs
+from quatjax.splines._minimal import DEGREE
 
 from .helpers import jit_with_options
 from .test_splines import walk
@@ -109,7 +110,7 @@ def test_vmap_over_no_key_sets():
     times, keys = np.zeros((0, 6)), np.zeros((0, 6, 4))
     for f in (jax.vmap(fit), jax.jit(jax.vmap(fit))):
         c = f(times, keys)
-        assert c.keys.shape == (0, 6, 4) and c.coefficients.shape == (0, 5, 8, 3)
+        assert c.keys.shape == (0, 6, 4) and c.coefficients.shape == (0, 5, DEGREE + 1, 3)
         solved = c.result == optx.RESULTS.successful
         assert solved.shape == (0,) and c.stats["num_steps"].shape == (0,)
         samples = jax.vmap(lambda c: c(jnp.linspace(0.0, 5.0, 3)))(c)

@@ -31,7 +31,7 @@ from .test_splines import walk
 
 
 def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
-    r = m._one_segment(jnp.concatenate([u, z[18:]]), order)
+    r = m._one_segment(jnp.concatenate([u, z[m.SEGMENT :]]), order)
     return 0.5 * jnp.sum(r * r)
 
 
@@ -139,18 +139,19 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     dtheta = jnp.asarray(rng.normal(size=(N_KEYS - 1, 4)))  # along (delta, h)
     (res, grad), (hess, tangent) = _segment_gradient(z), _segment_hessian(z, m.QUAD_ORDER, dtheta)
     np.testing.assert_allclose(res, _residuals(z), rtol=1e-12, atol=1e-12)
-    ref_g, ref_h = _energy_grad(z[:, :18], z), _energy_hessian(z[:, :18], z, m.QUAD_ORDER)
+    u = z[:, : m.SEGMENT]
+    ref_g, ref_h = _energy_grad(u, z), _energy_hessian(u, z, m.QUAD_ORDER)
     assert float(jnp.max(jnp.abs(grad - ref_g)) / jnp.max(jnp.abs(ref_g))) < 1e-12
     assert float(jnp.max(jnp.abs(hess - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
     # the implicit derivative's term along the other inputs (`_input_tangent`)
-    ref_t = _gradient_jvp(z, jnp.concatenate([jnp.zeros_like(z[:, :18]), dtheta], axis=-1))
+    ref_t = _gradient_jvp(z, jnp.concatenate([jnp.zeros_like(u), dtheta], axis=-1))
     assert float(jnp.max(jnp.abs(tangent - ref_t)) / jnp.max(jnp.abs(ref_t))) < 1e-12
     # the solver's Hessian, at fewer nodes (the same code as the one just checked): close
     hess8 = _segment_hessian(z, m.HESSIAN_ORDER)
     coarse = float(jnp.max(jnp.abs(hess8 - ref_h)) / jnp.max(jnp.abs(ref_h)))
     assert 1e-6 < coarse < 5e-3, coarse  # measured 4e-5 (30 deg) to 9e-4 (175 deg)
     # the Gauss-Newton part alone is measurably different (what Newton adds)
-    jac = _jacobian(z)[..., :18]
+    jac = _jacobian(z)[..., : m.SEGMENT]
     gn = jnp.einsum("srp,srq->spq", jac, jac)
     assert float(jnp.max(jnp.abs(gn - ref_h)) / jnp.max(jnp.abs(ref_h))) > 1e-3
 
@@ -206,6 +207,44 @@ def test_block_thomas_equals_the_dense_solve(b):
     rhs = rng.normal(size=(n, b))
     got = block_thomas(*(jnp.asarray(m) for m in blocks), jnp.asarray(rhs))
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
+
+
+@pytest.mark.parametrize("local", [m.BLOCK - 6, 2])
+def test_condensed_block_thomas_equals_the_dense_solve(local):
+    """`local` trailing unknowns per block coupled only to their own block and to the
+    next block's leading ones (the fit's bubbles) are condensed out before the sweep
+    (`_condensed_factor`): the same solution as the dense solve, for several right-hand
+    sides of one factorisation, on a nonsymmetric system and on the fit's own Hessian."""
+    rng = np.random.default_rng(local)
+    n, b = 7, m.BLOCK
+    p = b - local
+    blocks = [rng.normal(size=(n, b, b)) for _ in range(3)]
+    blocks[0] += 4.0 * b * np.eye(b)
+    blocks[1][0], blocks[2][-1] = 0.0, 0.0
+    blocks[2][:, :, p:] = 0.0  # no coupling to the next block's local unknowns
+    blocks[1][:, p:, :] = 0.0  # nor of the local unknowns to the block before
+    dense = _dense_blocks(blocks)
+    jblocks = [jnp.asarray(x) for x in blocks]
+    factors = block_factor(*jblocks, local=local)
+    assert len(factors) == 7 and factors[0].shape == (n, p, p)
+    for seed in (0, 1):
+        rhs = np.random.default_rng(seed).normal(size=(n, b))
+        want = np.linalg.solve(dense, rhs.reshape(-1))
+        got = block_solve(factors, jblocks[1], jnp.asarray(rhs))
+        np.testing.assert_allclose(got.reshape(-1), want, rtol=0, atol=1e-12 * np.abs(want).max())
+    # the key Hessian of a fit (bubbles pinned at the last key), as the implicit
+    # derivative solves it: condensed and plain equal
+    times, keys = walk(N_KEYS, 120, seed=2)
+    c = qs.fit_minimal_acceleration(times, keys)
+    problem = m._Problem(
+        jnp.asarray(times), c.keys, jnp.asarray(m._end_mask(N_KEYS)), jnp.zeros((N_KEYS, b))
+    )
+    y = jnp.asarray(rng.normal(size=(N_KEYS, b)))
+    hess = m._newton_hessian(y, problem)
+    rhs = jnp.asarray(rng.normal(size=(N_KEYS, b)))
+    plain = block_thomas(*hess, rhs)
+    condensed = block_thomas(*hess, rhs, local=m.BLOCK - 6)
+    np.testing.assert_allclose(condensed, plain, rtol=0, atol=1e-10 * float(jnp.abs(plain).max()))
 
 
 def test_solver_units_condition_the_hessian_whatever_the_intervals():
@@ -291,29 +330,32 @@ def test_damping_after_a_rejection_follows_nielsen():
     """120-degree steps beside intervals up to 100x longer: a well-predicted step
     divided the damping by 100 and the nearly undamped step after it was rejected,
     over and over, until the solve ran out of its 256 steps. With Nielsen's update
-    after a rejection it converges (66 steps; the default, with its careful Hessians and
-    relaxed chord steps, 25), to the point that Newton at every step reaches at a
-    tighter tolerance."""
+    after a rejection it converges (89 steps; the default, with its careful Hessians and
+    relaxed chord steps, 28; 43 and 30 with two bubbles per segment), to the point that
+    Newton at every step reaches at a tighter tolerance."""
     n = N_KEYS
     keys = walk(n, 120, seed=1)[1]
     dt = 10.0 ** np.random.default_rng(101).uniform(-2, 0, n - 1)
     times = np.concatenate([[0.0], np.cumsum(dt)])
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)  # raises if out of steps
     assert int(c.stats["num_steps"]) < 256
-    # J to 1e-10: at XLA's default options the two solves of this set stop 2.5e-11 apart
-    # in J (velocities 2.5e-9 of their largest, 65 and 68 steps), where the test run's
-    # options give equal results; a change of ~1e-13 in the inverse Jacobian's series
-    # (12 terms instead of 8) had been enough to move them off each other
-    _assert_at_newtons_limit(c, times, keys, j_rtol=1e-10)
+    # J to 3e-10: the set is ill-conditioned, and where the two solves stop along its
+    # nearly flat direction moves with rounding. With two bubbles per segment they
+    # stopped 2.5e-11 apart in J at XLA's default options (velocities 2.5e-9 of their
+    # largest), equal at the test run's; a change of ~1e-13 in the inverse Jacobian's
+    # series (12 terms instead of 8) had been enough to move them. With three, 1.2e-10
+    # at the test run's options and 5.8e-11 at the defaults (velocities 7.4e-9; 89
+    # steps against 74 of Newton at every step).
+    _assert_at_newtons_limit(c, times, keys, j_rtol=3e-10)
 
 
 def test_a_poorly_predicted_step_makes_the_damping_cautious():
     """Random rotations (steps up to 180 degrees) at intervals up to 30x apart: after a
     rejection the damping fell back below its initial value, and accepted steps along a
     nearly flat valley, each predicted ~30x too well (rho ~ 0.03), kept it there: 104
-    steps. Counting such steps as cautious (Nielsen's update) takes 42 (the default, with
-    its careful Hessians, 21), to the point that Newton at every step reaches at a
-    tighter tolerance."""
+    steps. Counting such steps as cautious (Nielsen's update) takes 37 (the default, with
+    its careful Hessians, 22; 55 and 21 with two bubbles per segment), to the point that
+    Newton at every step reaches at a tighter tolerance."""
     times, keys = _random_rotations(7, 30)
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)
     assert int(c.stats["num_steps"]) < 60
@@ -323,13 +365,13 @@ def test_a_poorly_predicted_step_makes_the_damping_cautious():
 def test_careful_hessians_take_the_energys_nodes():
     """Random rotations at intervals up to 100x apart: with the 8-node Hessian
     throughout this set runs out of its 256 steps (the model fails along segments that
-    wind far). The default solver (`careful=True`) takes its first Hessian at 6 nodes and
+    wind far). The default solver (`careful=True`) takes its first Hessian at 7 nodes and
     the energy's 12 for the Hessians after it (or after the first rejected or poorly
-    predicted step), in two groups of 6 (equal to the 12-node Hessian to rounding), and
-    the solve converges (32 steps), to the point that Newton at every step reaches at a
-    tighter tolerance. (Where the 8-node solve stops, J is 3e-6 lower, relative; it was
-    higher from the warm start before `_warm_start`'s: not at a stationary point, and
-    the energy is not convex here, so J is not compared.)"""
+    predicted step), in two groups of 7 (equal to the 12-node Hessian to rounding), and
+    the solve converges (42 steps; 55 with two bubbles per segment), to the point that
+    Newton at every step reaches at a tighter tolerance. (Where the 8-node solve stops,
+    J is 3e-6 lower, relative; it was higher from the warm start before `_warm_start`'s:
+    not at a stationary point, and the energy is not convex here, so J is not compared.)"""
     n = N_KEYS
     times, keys = _random_rotations(1, 100)
     stuck = qs.fit_minimal_acceleration(times, keys, solver=PLAIN, throw=False)
@@ -338,7 +380,7 @@ def test_careful_hessians_take_the_energys_nodes():
     c = qs.fit_minimal_acceleration(times, keys)  # raises if not solved
     assert int(c.stats["num_steps"]) < 60
     _assert_at_newtons_limit(c, times, keys, careful=True)
-    # the grouped Hessians are the 12- and the 6-node one; careful=False's the 8-node one
+    # the grouped Hessians are the 12- and the 7-node one; careful=False's the 8-node one
     problem = m._Problem(
         jnp.asarray(times), c.keys, jnp.asarray(m._end_mask(n)), jnp.zeros((n, m.BLOCK))
     )
@@ -357,11 +399,11 @@ def test_careful_hessians_take_the_energys_nodes():
         return [*grouped, m._newton_hessian(y, problem)], direct
 
     got, want = hessians(y, problem)
-    assert (m.GROUP_ORDER, m.HESSIAN_ORDER) == (6, 8)
+    assert (m.GROUP_ORDER, m.HESSIAN_ORDER) == (7, 8)
     for blocks, ref_blocks in zip(got, want, strict=True):
         for a, ref in zip(blocks, ref_blocks, strict=True):
             np.testing.assert_allclose(a, ref, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
-    # the 6-node Hessian is not the 12-node one (what the careful ones add)
+    # the 7-node Hessian is not the 12-node one (what the careful ones add)
     far = float(jnp.max(jnp.abs(got[1][0] - want[0][0])) / jnp.max(jnp.abs(want[0][0])))
     assert far > 1e-6, far
     # under vmap (its rule: the members' segments as one list), each member's own; a
@@ -690,7 +732,8 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
             qs.fit_minimal_acceleration(t, k)
     # an unsolved window: the glued curve reports it (`throw=True` raises on that result)
     short = qs.fit_minimal_acceleration(times, keys, max_steps=2, throw=False)
-    assert short.result != optx.RESULTS.successful and short.coefficients.shape == (n - 1, 8, 3)
+    assert short.result != optx.RESULTS.successful
+    assert short.coefficients.shape == (n - 1, m.DEGREE + 1, 3)
     # windows that overlap too little disagree at the glue keys: one program instead
     agreed = _spy_on_glue(monkeypatch)
     monkeypatch.setattr(m, "PART_OVERLAP", 2)

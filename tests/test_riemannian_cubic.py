@@ -102,14 +102,18 @@ def _start(curve, times):
 
 
 # (keys, step in degrees, seed, clamped ends, bound on J's excess over the optimum,
-# measured 7.5e-10, 8.9e-7, 1.8e-5, 3.4e-8 and 2.1e-6; before the fit's segments took
-# their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4, 2.5e-8, 6.3e-5)
+# measured 4.6e-11, 1.3e-7, 2.1e-6, 1.9e-10, 1.4e-7 and 3.6e-6 with three bubbles per
+# segment; with two, 7.5e-10, 8.9e-7, 1.8e-5, 3.4e-8, 2.1e-6 and 1.2e-5; before the
+# segments took their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4,
+# 2.5e-8, 6.3e-5 and 7.7e-6). Seed 3's walk has one long interval (1.57 s beside
+# 0.40-0.78 s) that the optimum spins around on: the hardest walk found at 120 degrees.
 CASES = [
-    (6, 60, 0, False, 3e-9),
-    (6, 150, 0, False, 3e-6),
-    (6, 175, 0, False, 5e-5),
-    (12, 60, 0, True, 1e-7),
-    (6, 150, 0, True, 5e-6),
+    (6, 60, 0, False, 1.5e-10),
+    (6, 150, 0, False, 4e-7),
+    (6, 175, 0, False, 6e-6),
+    (12, 60, 0, True, 6e-10),
+    (6, 150, 0, True, 4e-7),
+    (6, 120, 3, False, 1e-5),
 ]
 
 
@@ -130,7 +134,8 @@ def test_fit_is_within_its_bound_of_the_riemannian_cubic(n, step, seed, clamped,
     # the optimum is the least J over C2 curves through the keys, the fit one of them
     assert -1e-12 < excess < bound, excess
     # the rates at the keys agree with the optimum's, to ~sqrt of J's excess (measured
-    # 0.2-0.4 sqrt(excess) relative to the largest rate: 4.3e-6 to 1.5e-3)
+    # 0.05-0.16 sqrt(excess) relative to the largest rate, 9.2e-7 to 2.4e-4: 10-35x
+    # inside the bound)
     w = np.asarray(curve.angular_velocity(times, frame="body"))
     scale = np.abs(w).max()
     assert np.abs(w - u[: 3 * n].reshape(n, 3)).max() < np.sqrt(bound) * scale

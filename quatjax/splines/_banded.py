@@ -4,7 +4,7 @@ The Hessian of the spline energy couples only neighbouring keys, so it is
 block tridiagonal. Three matrix-vector products per block column (probe vectors
 that are 1 on every third block, "coloring") recover every block exactly, after
 which a block Thomas elimination solves in O(n b^3). A dense solve of the same
-system is O(n^3 b^3): at 10^4 keys with 12 unknowns per key, 1.7e15 flops.
+system is O(n^3 b^3): at 10^4 keys with 15 unknowns per key, 3.4e15 flops.
 """
 
 from __future__ import annotations
@@ -53,10 +53,12 @@ def _inverse(m: Array) -> Array:
     return jnp.stack(cols, axis=-1) / jnp.dot(m[0], cols[0])
 
 
-def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]:
+def block_factor(diag: Array, lower: Array, upper: Array, local: int = 0) -> tuple[Array, ...]:
     """Block Thomas elimination of `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`, for `block_solve`.
 
     Returns `C_j = M_j^-1 U_j` and `M_j^-1`, with the pivots `M_j = D_j - L_j C_j-1`.
+    With `local > 0`, the last `local` unknowns of each block are condensed out first
+    (`_condensed_factor`); the caller promises their structure.
     Factoring once and solving many right-hand sides costs ~6 ms and ~0.45 ms per
     solve for 1000 blocks of 12 x 12 (float64, CPU), where `BlockNewton` re-solves
     with a kept Hessian; equal to LU solves of each pivot to ~1e-15 (relative).
@@ -66,6 +68,9 @@ def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]
     Gauss-Jordan in the sweep (126-410 ms, a dozen kernels per step), and `unroll` of
     the scan (65-114 ms). The sweep's two products alone take 24-33 ms.
     """
+
+    if local:
+        return _condensed_factor(diag, lower, upper, local)
 
     def forward(c_prev, blocks):
         dj, lj, uj = blocks
@@ -78,8 +83,60 @@ def block_factor(diag: Array, lower: Array, upper: Array) -> tuple[Array, Array]
     return factors
 
 
-def block_solve(factors: tuple[Array, Array], lower: Array, rhs: Array) -> Array:
+def _previous(a: Array) -> Array:
+    """`a_j-1` along the leading axis, zero at `j = 0`."""
+    return jnp.concatenate([jnp.zeros_like(a[:1]), a[:-1]])
+
+
+def _next(a: Array) -> Array:
+    """`a_j+1` along the leading axis, zero at the last `j`."""
+    return jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])
+
+
+def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tuple[Array, ...]:
+    """`block_factor` with the last `local` unknowns `b_j` of each block condensed out.
+
+    Each block's unknowns are `x_j = (n_j, b_j)`, where `b_j` is coupled only to its own
+    block and to the next block's leading `n_j+1`: `U_j` is zero in the columns of
+    `b_j+1` and `L_j` in the rows of `b_j` (the bubbles of the spline fit, local to the
+    segment after their key). The rows of `b_j` read `B_j b_j = r_b_j - D_bn n_j - U_bn
+    n_j+1`, so with `E_j = B_j^-1`, `P_j = E_j D_bn` and `Q_j = E_j U_bn`, the unknowns
+    `n` solve a block-tridiagonal system of their own (static condensation):
+
+        D'_j = D_nn - D_nb P_j - L_nb Q_j-1,   L'_j = L_nn - L_nb P_j-1,
+        U'_j = U_nn - D_nb Q_j,                r'_j = r_n - D_nb E_j r_b_j - L_nb E_j-1 r_b_j-1,
+
+    and then `b_j = E_j r_b_j - P_j n_j - Q_j n_j+1`. The `B_j` are inverted all at
+    once, outside the sweep, and the sweep runs on the smaller blocks of `n`.
+    Returns the reduced system's `(C_j, M_j^-1)`, `L'`, `E`, `P`, `Q` and `D_nb`.
+    """
+    p = diag.shape[-1] - local
+    e = jnp.linalg.inv(diag[:, p:, p:])
+    d_nb, l_nb = diag[:, :p, p:], lower[:, :p, p:]
+    pm, qm = e @ diag[:, p:, :p], e @ upper[:, p:, :p]
+    d_red = diag[:, :p, :p] - d_nb @ pm - l_nb @ _previous(qm)
+    l_red = lower[:, :p, :p] - l_nb @ _previous(pm)
+    u_red = upper[:, :p, :p] - d_nb @ qm
+    return (*block_factor(d_red, l_red, u_red), l_red, e, pm, qm, d_nb)
+
+
+def block_solve(factors: tuple[Array, ...], lower: Array, rhs: Array) -> Array:
     """Solve with the `block_factor` of `(diag, lower, upper)` for `rhs` `(n, b)`."""
+    if len(factors) > 2:  # condensed (`_condensed_factor`)
+        reduced, (l_red, e, pm, qm, d_nb) = factors[:2], factors[2:]
+        p = l_red.shape[-1]
+        eb = jnp.einsum("nij,nj->ni", e, rhs[:, p:])
+        l_nb = lower[:, :p, p:]
+        r_red = (
+            rhs[:, :p]
+            - jnp.einsum("nij,nj->ni", d_nb, eb)
+            - jnp.einsum("nij,nj->ni", l_nb, _previous(eb))
+        )
+        nodes = block_solve(reduced, l_red, r_red)
+        local = (
+            eb - jnp.einsum("nij,nj->ni", pm, nodes) - jnp.einsum("nij,nj->ni", qm, _next(nodes))
+        )
+        return jnp.concatenate([nodes, local], axis=-1)
     cs, m_inv = factors
 
     def forward(d_prev, blocks):
@@ -99,9 +156,10 @@ def block_solve(factors: tuple[Array, Array], lower: Array, rhs: Array) -> Array
     return xs
 
 
-def block_thomas(diag: Array, lower: Array, upper: Array, rhs: Array) -> Array:
-    """Solve the block-tridiagonal system `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`."""
-    return block_solve(block_factor(diag, lower, upper), lower, rhs)
+def block_thomas(diag: Array, lower: Array, upper: Array, rhs: Array, local: int = 0) -> Array:
+    """Solve the block-tridiagonal system `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`
+    (`local`: `block_factor`'s)."""
+    return block_solve(block_factor(diag, lower, upper, local), lower, rhs)
 
 
 class BlockTridiagonal(lx.AbstractLinearSolver):

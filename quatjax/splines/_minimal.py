@@ -15,39 +15,45 @@ middle of its key step `delta_i = Log(q_i^-1 q_i+1)`,
 
     q(t) = m_i Exp(r(u)),   m_i = q_i Exp(delta_i / 2),   u = (t - t_i) / h_i,
 
-with `r` a polynomial in `u` of degree 7 with values in R^3 (rotation vectors):
+with `r` a polynomial in `u` of degree 8 with values in R^3 (rotation vectors):
 the quintic Hermite interpolant of `r(0) = -delta_i / 2`, `r(1) = delta_i / 2` and of
 first and second derivatives derived from the *key unknowns* `(omega_i, alpha_i)`
-(body angular velocity and acceleration at each key), plus two "bubble" terms
-`u^3 (1-u)^3 (b0 + b1 (2u - 1))` that vanish to second order at both ends. Whatever
-the unknowns, the curve interpolates every key and is C2 by construction; the solver
-only lowers J. The end data use the right Jacobian of Exp: `omega = J_r(r) r'` and
-`alpha = J_r(r) r'' + (dJ_r[r'] r')`, inverted exactly, at both ends.
+(body angular velocity and acceleration at each key), plus three "bubble" terms
+`u^3 (1-u)^3 (b0 + b1 P_1(2u - 1) + b2 P_2(2u - 1))` (Legendre `P_k`) that vanish to
+second order at both ends. Whatever the unknowns, the curve interpolates every key and is
+C2 by construction; the solver only lowers J. The end data use the right Jacobian of
+Exp: `omega = J_r(r) r'` and `alpha = J_r(r) r'' + (dJ_r[r'] r')`, inverted exactly, at
+both ends.
 
-Why degree 7: keys about one axis give the scalar cubic spline exactly (degree 3 is in
-the family); for curved paths the bubbles absorb what the Hermite quintic cannot. Why
-the middle: there `|r| <= |delta_i| / 2 < pi / 2`, where `Exp` bends little. Against the
+Why this family: keys about one axis give the scalar cubic spline exactly (degree 3 is
+in it); for curved paths the bubbles absorb what the Hermite quintic cannot. Why the
+middle: there `|r| <= |delta_i| / 2 < pi / 2`, where `Exp` bends little. Against the
 exact optimum (Riemannian cubics solved by multiple shooting,
-`tests/test_riemannian_cubic.py`; walks of 6 and 12 keys, 3 seeds each), J's excess is
-at most 2e-8 (60-degree steps), 9e-8 (90), 2.7e-7 (120), 9e-7 (150), 4.4e-6 (165) and
-1.8e-5 (175), where the chart at the segment's first key (`r(0) = 0`, as first built)
-gave 1.8e-8, 1.8e-7, 2.9e-6, 4.2e-5, 1.9e-4 and 5.6e-4, at 1.02x the time of a vmapped
-chunk of 53 fits of 20 keys, 0.98x at 1000 keys (one step fewer) and 1.09x at 10^4 keys
-(alternating runs; the left end's data now take the inverse Jacobian too, both ends as
-one array). Not so on a walk whose one long interval (1.57 s beside 0.40-0.78 s) the
-optimum spins around on: there the excess was 1.6e-6 (90 degrees) and 1.2e-5 (120) in
-the middle chart, 1.5e-6 and 7.7e-6 in the first, and from 150 degrees on the shooting
-found no Riemannian cubic near the fit. Three bubbles in the middle chart (a prototype,
-on those walks and a fourth seed) gave at most 2.1e-6 at 175 degrees, and 3.6e-6 at 120
-on that walk (not built: blocks of 15 unknowns instead of 12); in the first chart three
-and four bubbles had reached 1.6e-4 and 3.3e-5 at 175 degrees (6 keys).
+`tests/test_riemannian_cubic.py`; walks of 6 and 12 keys, 3 seeds each), J's excess
+(relative, worst of the 6 walks, natural ends) is
+
+    steps (degrees)               60      90      120     150     165     175
+    first chart, two bubbles      1.8e-8  1.8e-7  2.9e-6  4.2e-5  1.9e-4  5.6e-4
+    middle chart, two bubbles     2.0e-8  9.1e-8  2.7e-7  9.1e-7  4.4e-6  1.8e-5
+    middle chart, three bubbles   4.6e-11 1.3e-9  1.5e-8  1.3e-7  5.0e-7  2.1e-6
+
+(the first chart at each segment's first key, `r(0) = 0`, as first built; with clamped
+ends, three bubbles: 2.8e-10, 3.8e-9, 2.7e-8, 1.4e-7, 4.5e-7 and 2.0e-6). On a walk
+whose one long interval (1.57 s beside 0.40-0.78 s) the optimum spins around on, three
+bubbles give 1.8e-7 at 90 degrees and 3.6e-6 at 120 (two: 1.6e-6 and 1.2e-5); from 150
+degrees on the shooting found no Riemannian cubic near the fit there. The middle chart
+cost 1.02x the time of a vmapped chunk of 53 fits of 20 keys, 0.98x at 1000 keys and
+1.09x at 10^4 keys; the third bubble (blocks of 15 unknowns per key instead of 12, the
+bubbles condensed out of each factorisation: `BlockNewton.local`) 1.3-1.45x, 1.15-1.2x
+and 1.1-1.12x (alternating runs in one process, three sets). In the first chart three
+and four bubbles had reached only 1.6e-4 and 3.3e-5 at 175 degrees (6 keys).
 
 Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose
 squares sum to J. Each touches the unknowns of two neighbouring keys only, so the
 Hessian of J is block tridiagonal. Solver: `BlockNewton` (an optimistix
 minimiser), damped Newton steps on the Hessian (`_segment_hessian`: the
 Gauss-Newton part plus the curvature of the acceleration in closed form,
-`_node_alpha_hessian`; a solve's first Hessian at 6 nodes, later ones, and any after
+`_node_alpha_hessian`; a solve's first Hessian at 7 nodes, later ones, and any after
 a rejected or poorly predicted step, at the energy's 12: `careful=True`), each an O(n)
 block Thomas solve,
 in a trust region, and chord steps that keep the last Hessian and its factorisation
@@ -106,21 +112,27 @@ from ._curve import (
 from ._newton import BlockNewton, minimise_members
 from ._so3 import body_rates, right_jacobian_solve
 
-N_BUBBLES = 2
+N_BUBBLES = 3
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
 BLOCK = 6 + 3 * N_BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
+SEGMENT = BLOCK + 6  # unknowns per segment: its first key's, its last key's omega and alpha
+DATA = 6 + N_BUBBLES  # Hermite data per segment (`_hermite_data`)
 QUAD_ORDER = 12  # Gauss-Legendre nodes per segment of the energy
 HESSIAN_ORDER = 8  # nodes per segment of a `BlockNewton(careful=False)`'s Hessians
 # nodes per group of the careful Hessians (`_hessian_rules`): a solve's first Hessian is
-# one group, later ones (and any after a failed step) the energy's `QUAD_ORDER` in two
-GROUP_ORDER = 6
+# one group, later ones (and any after a failed step) the energy's `QUAD_ORDER` in two.
+# The fewest that integrate the flat energy `|r''|^2` (degree `2 DEGREE - 4`) exactly:
+# with 6 nodes for degree 8, the fits of 6 and 12 keys at 60 degrees took 12-14 steps
+# instead of 5 (the Hessian then misses the last bubble's curvature).
+GROUP_ORDER = DEGREE - 1
 
 
 def _hermite_matrix() -> np.ndarray:
     """Power-basis coefficients `(DEGREE + 1, 6 + N_BUBBLES)` of the segment basis.
 
     Columns: the quintic Hermite basis for `p0, v0, a0, p1, v1, a1` (values and
-    u-derivatives at u = 0 and 1), then the bubbles `u^3 (1-u)^3 (2u - 1)^k`.
+    u-derivatives at u = 0 and 1), then the bubbles `u^3 (1-u)^3 P_k(2u - 1)`, `P_k`
+    the Legendre polynomials (`1`, `2u - 1`, `(3 (2u - 1)^2 - 1) / 2`).
     """
     cols = []
     # Solve for each quintic Hermite basis function from its end conditions.
@@ -134,7 +146,8 @@ def _hermite_matrix() -> np.ndarray:
         cols.append(np.concatenate([v[:, j], np.zeros(DEGREE - 5)]))
     bubble = np.polynomial.Polynomial([0, 0, 0, 1]) * np.polynomial.Polynomial([1, -1]) ** 3
     for k in range(N_BUBBLES):
-        p = bubble * np.polynomial.Polynomial([-1, 2]) ** k
+        legendre = np.polynomial.Legendre.basis(k).convert(kind=np.polynomial.Polynomial)
+        p = bubble * legendre(np.polynomial.Polynomial([-1, 2]))
         c = np.zeros(DEGREE + 1)
         c[: len(p.coef)] = p.coef
         cols.append(c)
@@ -371,9 +384,10 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
 
 
 def _segment_jacobian(z: Array) -> Array:
-    """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule: `(n-1, 36, 22)`.
+    """`jax.jacfwd(_one_segment)` over `(n-1, _Z_SIZE)` inputs, by the chain rule:
+    `(n-1, 3 QUAD_ORDER, _Z_SIZE)`.
 
-    The residuals depend on `z` through the 8 Hermite data of the segment
+    The residuals depend on `z` through the `DATA` Hermite data of the segment
     (`_segment_coefficients`), linear in the bubbles, and through `h`. So the
     nonlinear part is differentiated per node in the 9 inputs `(r, r', r'')` of
     `body_rates` (`_node_alpha_jacobian`) and per segment in the 9 inputs
@@ -381,7 +395,7 @@ def _segment_jacobian(z: Array) -> Array:
     the rest is the basis at the nodes (constants) and small products. Forward
     mode over all 22 inputs at every node cost 66 ms for 999 segments, this 24 ms
     with a forward-mode node Jacobian and ~19 ms with `_node_alpha_jacobian`
-    (float64, 2-core CPU; equal to 1e-13).
+    (float64, 2-core CPU, two bubbles; equal to 1e-13).
     """
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     phi = jnp.asarray(_basis_at_nodes(), z.dtype)  # (order d, node g, basis m)
@@ -431,8 +445,8 @@ def _segment_jacobian(z: Array) -> Array:
         + vec(g[5], 2.0 * hh * rddot[1])
         + at_fixed_data
     )
-    blocks = [d_w0, d_a0, g[6], g[7], d_w1, d_a1, d_delta, d_h[..., None]]
-    dalpha = jnp.concatenate(blocks, axis=-1)  # (S, g, 3, 22), in the order of z
+    blocks = [d_w0, d_a0, *g[6:DATA], d_w1, d_a1, d_delta, d_h[..., None]]
+    dalpha = jnp.concatenate(blocks, axis=-1)  # (S, g, 3, _Z_SIZE), in the order of z
     sw = jnp.sqrt(hh * weights[None, :])[..., None]  # residual = sqrt(h w_g) alpha
     jac = sw[..., None] * dalpha
     jac = jac.at[..., -1].add(0.5 / hh[..., None] * sw * alpha)
@@ -529,7 +543,8 @@ def _ends(z: Array) -> tuple[Array, Array, Array]:
     end's data are linear; new processes, alternating)."""
     half = 0.5 * z[:, _Z_DELTA]
     rho = jnp.stack([-half, half])
-    return rho, jnp.stack([z[:, 0:3], z[:, 12:15]]), jnp.stack([z[:, 3:6], z[:, 15:18]])
+    w = jnp.stack([z[:, 0:3], z[:, BLOCK : BLOCK + 3]])
+    return rho, w, jnp.stack([z[:, 3:6], z[:, BLOCK + 3 : SEGMENT]])
 
 
 def _end(x: Array) -> Array:
@@ -610,7 +625,7 @@ def _end_jacobian(rho: Array, rdot: Array) -> tuple[Array, Array, tuple[Array, .
 
 def _node_values(z: Array, basis, data: Array) -> tuple[Array, Array]:
     """`h^-d` `(S, 3)` per u-derivative `d` (`_per_order`) and `y = (r, r', r'')`
-    `(S, g, 3, 3)` at the nodes of `basis` `(d, g, m)`, from the Hermite data `(S, 8, 3)`."""
+    `(S, g, 3, 3)` at the nodes of `basis` `(d, g, m)`, from the Hermite data `(S, DATA, 3)`."""
     scale = _per_order(z[:, -1])
     return scale, _to_nodes(basis, scale, data)
 
@@ -639,17 +654,18 @@ def _from_nodes(basis, factor: Array, grad_y: Array) -> Array:
 
 
 def _hermite_data(z: Array, rdot: Array, rddot: Array) -> Array:
-    """The 8 data `(S, 8, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
+    """The `DATA` data `(S, DATA, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
     from `rdot`, `rddot` `(2, S, 3)` at its two ends (`_end_data` of `_ends`)."""
     hh = z[:, -1:]
-    b0, b1, half = z[:, 6:9], z[:, 9:12], 0.5 * z[:, _Z_DELTA]
+    half = 0.5 * z[:, _Z_DELTA]
     ends = [hh * rdot[0], hh * hh * rddot[0], half, hh * rdot[1], hh * hh * rddot[1]]
-    return jnp.stack([-half, *ends, b0, b1], axis=1)
+    bubbles = [z[:, 6 + 3 * k : 9 + 3 * k] for k in range(N_BUBBLES)]
+    return jnp.stack([-half, *ends, *bubbles], axis=1)
 
 
 def _segment_gradient(z: Array) -> tuple[Array, Array]:
-    """Residuals `(S, 36)` and the gradient `(S, 18)` of each segment's energy
-    `E = |res|^2 / 2` in its 18 unknowns (`z[:, :18]`).
+    """Residuals `(S, 3 QUAD_ORDER)` and the gradient `(S, SEGMENT)` of each segment's
+    energy `E = |res|^2 / 2` in its `SEGMENT` unknowns (`z[:, :SEGMENT]`).
 
     `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the 8
     data of the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h`
@@ -678,13 +694,13 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
         ((h3 * gd[:, (1, 4)]).swapaxes(0, 1), (h3 * h3 * gd[:, (2, 5)]).swapaxes(0, 1))
     )
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
-    grad = [g_w[0], g_a[0], gd[:, 6], gd[:, 7], g_w[1], g_a[1]]
+    grad = [g_w[0], g_a[0], *gd[:, 6:DATA].swapaxes(0, 1), g_w[1], g_a[1]]
     return res, jnp.concatenate(grad, axis=-1)
 
 
 # The Hermite data that the unknowns enter (`_hermite_data`), in the order of the unknowns:
 # h rdot0 and h^2 rddot0 (the left key's), the bubbles, then h rdot1 and h^2 rddot1.
-_UNKNOWN_DATA = (1, 2, 6, 7, 4, 5)
+_UNKNOWN_DATA = (1, 2, *range(6, DATA), 4, 5)
 
 
 @functools.cache
@@ -729,12 +745,12 @@ def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _segment_hessian(
     z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None, rule=None
 ) -> Array | tuple[Array, Array]:
-    """The Hessian `(S, 18, 18)` of each segment's energy `E = |res|^2 / 2` in its 18
-    unknowns (`z[:, :18]`), with the energy's quadrature at `order` nodes; with
+    """The Hessian `(S, SEGMENT, SEGMENT)` of each segment's energy `E = |res|^2 / 2` in
+    its `SEGMENT` unknowns (`z[:, :SEGMENT]`), with the energy's quadrature at `order` nodes; with
     `dtheta` `(S, 4)`, also the derivative of the gradient along the segment's other
     inputs, `(delta, h)` (`_input_tangent`).
 
-    With `y_g = (r, r', r'')` at node `g`, linear in the 6 Hermite data `D` of the
+    With `y_g = (r, r', r'')` at node `g`, linear in the `DATA - 2` Hermite data `D` of the
     unknowns (`y_g = P_g D`, `P_g = phi^(d)(u_g) h^-d x I_3`), and `D` linear in the
     bubbles, the keys' `omega` and `alpha` entering through each end's data
     `rho = _end(-+delta / 2, omega, alpha)`:
@@ -745,7 +761,8 @@ def _segment_hessian(
     bubbles), plus `sum_i mu_i d2 rho_i`, `mu = dE / d rho`. Since `P_g` is a
     Kronecker product with constant basis values, the sum over nodes is one matrix
     product of the scaled node curvatures `(S x 9, order x 9)` with the constant
-    `_basis_products` `(order x 9, 36)`: 999 segments at 8 nodes, alternating runs, ~12 ms against
+    `_basis_products` `(order x 9, (DATA - 2)^2)`: 999 segments at 8 nodes (two bubbles),
+    alternating runs, ~12 ms against
     ~23 for the per-node products with the unknowns' `M_g` (Kronecker on the left
     key's, dense on the right's), which themselves had been 44-47 against 60 ms
     with a dense `M_g`.
@@ -787,16 +804,19 @@ def _segment_hessian(
         tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
-    hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, 18, 18)
+    # (The unknown data padded to 8 with a zero column for this product, so that the
+    # transposes of its result run on even sizes: a chunk of 53 fits of 20 keys took
+    # 1.32x the time of two bubbles' against 1.36x, within the noise; not kept.)
+    hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, SEGMENT, SEGMENT)
     # to the unknowns: T = diag(T_0, I, T_1), T_k = diag(h, h^2) d rho / d (omega, alpha)
     per = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None]
     t0, t1 = per * dend  # (S, 6, 6) each
-    cols = [hd[:, :, 0:6] @ t0, hd[:, :, 6:12], hd[:, :, 12:18] @ t1]
+    cols = [hd[:, :, 0:6] @ t0, hd[:, :, 6:BLOCK], hd[:, :, BLOCK:SEGMENT] @ t1]
     hd = jnp.concatenate(cols, axis=-1)
     rows = [
         jnp.swapaxes(t0, -1, -2) @ hd[:, 0:6],
-        hd[:, 6:12],
-        jnp.swapaxes(t1, -1, -2) @ hd[:, 12:18],
+        hd[:, 6:BLOCK],
+        jnp.swapaxes(t1, -1, -2) @ hd[:, BLOCK:SEGMENT],
     ]
     hess = jnp.concatenate(rows, axis=-2)
     # mu . rho: rdot = D omega with D = J_r(rho)^-1 is linear, and rddot =
@@ -807,12 +827,13 @@ def _segment_hessian(
     lam_c = jnp.einsum("eslk,esl->esk", dmat, mu[..., 3:6])
     w_c = _velocity_curvature(rho, lam_c, coef_c)
     h_rho = -jnp.einsum("eslp,eslm,esmq->espq", dmat, w_c, dmat)
-    hess = hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, 12:15, 12:15].add(h_rho[1])
+    right = slice(BLOCK, BLOCK + 3)
+    hess = hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, right, right].add(h_rho[1])
     return hess if dtheta is None else (hess, tangent)
 
 
 def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array:
-    """`d (dE / d unknowns)` `(S, 18)` along `dtheta = (d delta, d h)` `(S, 4)`, the
+    """`d (dE / d unknowns)` `(S, SEGMENT)` along `dtheta = (d delta, d h)` `(S, 4)`, the
     unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
     differentiated: the node values `y_g = P_g D` move with the data `D` and with the
     `h^-d` of `P_g`, the node gradients by the node curvatures `d2E / d y_g^2`, the
@@ -833,7 +854,7 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
         for e in (0, 1)
     ]
     zero = jnp.zeros_like(dhalf)
-    ddata = jnp.stack([*ddata[0], *ddata[1], zero, zero], axis=1)  # (S, 8, 3)
+    ddata = jnp.stack([*ddata[0], *ddata[1], *[zero] * N_BUBBLES], axis=1)  # (S, DATA, 3)
     # the factors h^-d: d h^-d = -d (dh / h) h^-d
     rel = dh / h
     dscale = scale * (-jnp.arange(3, dtype=z.dtype)[None, :] * rel[:, None])
@@ -854,7 +875,7 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
 
     tangent = jax.jvp(end_vjp, (rho, (mu[..., 0:3], mu[..., 3:6])), (drho, dmu))[1]
     tangent = [(tangent[0][e], tangent[1][e]) for e in (0, 1)]
-    out = [*tangent[0], dgd[:, 6], dgd[:, 7], *tangent[1]]
+    out = [*tangent[0], *dgd[:, 6:DATA].swapaxes(0, 1), *tangent[1]]
     return jnp.concatenate(out, axis=-1)
 
 
@@ -862,7 +883,7 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
 def _segments(z: Array) -> Array:
     """`_one_segment` over `(n-1, _Z_SIZE)` inputs, with a block-sparse derivative.
 
-    The custom JVP computes each segment's small `(36, 22)` Jacobian once
+    The custom JVP computes each segment's small `(3 QUAD_ORDER, _Z_SIZE)` Jacobian once
     (`_segment_jacobian`) and applies it to the tangents. Under `jax.linearize`, as
     optimistix's least-squares solvers use it, the Jacobians are computed once per
     step and every Jacobian-vector product (the banded solver probes 36 of them,
@@ -1080,8 +1101,8 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
 
     Per segment (`_segment_hessian`): for a `BlockNewton(careful=False)` at
     `HESSIAN_ORDER` = 8 nodes throughout; for a careful one (`careful` traced) at
-    `GROUP_ORDER` = 6 nodes, or with `careful` true at the energy's `QUAD_ORDER` = 12 in
-    two groups of 6 (`_hessian_rules`), so that one compiled Hessian serves both.
+    `GROUP_ORDER` = 7 nodes, or with `careful` true at the energy's `QUAD_ORDER` = 12 in
+    two groups of 7 (`_hessian_rules`), so that one compiled Hessian serves both.
     """
     z = problem.segment_inputs(y * problem.scale)
     if careful is False:  # (a `BlockNewton(careful=False)`): no loop, constant nodes
@@ -1093,8 +1114,9 @@ def _newton_hessian(y: Array, problem: _Problem, careful=False) -> tuple[Array, 
 
 
 def _group_loop(z: Array, careful: Array) -> Array:
-    """`_segment_hessian` `(S, 18, 18)` of the segment inputs `z` at the 6-node rule,
-    or with `careful` at the 12-node one in two groups of 6 (`_hessian_rules`): a loop
+    """`_segment_hessian` `(S, SEGMENT, SEGMENT)` of the segment inputs `z` at the
+    `GROUP_ORDER`-node rule, or with `careful` at the energy's `QUAD_ORDER`-node one in
+    two groups of `GROUP_ORDER` (`_hessian_rules`): a loop
     over groups 0, or 1 and 2, in one piece."""
     tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
 
@@ -1102,7 +1124,7 @@ def _group_loop(z: Array, careful: Array) -> Array:
         rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
         return acc + _segment_hessian(z, GROUP_ORDER, rule=rule)
 
-    zero = jnp.zeros((z.shape[0], 18, 18), z.dtype)
+    zero = jnp.zeros((z.shape[0], SEGMENT, SEGMENT), z.dtype)
     return jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
 
 
@@ -1145,7 +1167,7 @@ def _grouped_hessians_rule(axis_size, in_batched, z, careful):
         # segments outermost, XLA gathered it)
         zm = jnp.swapaxes(zc, 0, 1)
         out = _group_loop(zm.reshape(members * zm.shape[1], -1), careful)
-        return jnp.swapaxes(out.reshape(*zm.shape[:2], 18, 18), 0, 1)
+        return jnp.swapaxes(out.reshape(*zm.shape[:2], SEGMENT, SEGMENT), 0, 1)
 
     out = _map_in_chunks(piece, jnp.swapaxes(z, 0, 1), max(1, CHUNK // members))
     return jnp.swapaxes(out, 0, 1), True
@@ -1157,13 +1179,14 @@ def _free_weight(problem: _Problem) -> Array:
 
 
 def _key_gradient(gz: Array, shape: tuple[int, int]) -> Array:
-    """Per-segment gradients in the 18 unknowns `(n-1, 18)` summed per key `(n, BLOCK)`."""
+    """Per-segment gradients in their unknowns `(n-1, SEGMENT)` summed per key `(n, BLOCK)`."""
     out = jnp.zeros(shape, gz.dtype).at[:-1].add(gz[:, _Z_LEFT])
     return out.at[1:, :6].add(gz[:, _Z_RIGHT])
 
 
 def _key_hessian(hess: Array, weight: Array, mask: Array) -> tuple[Array, Array, Array]:
-    """Per-segment Hessians `(n-1, 18, 18)` as key blocks `(diag, lower, upper)`, `(n, b, b)`.
+    """Per-segment Hessians `(n-1, SEGMENT, SEGMENT)` as key blocks `(diag, lower, upper)`,
+    `(n, b, b)`.
 
     `W H W + diag(mask)` with `W = diag(weight)`: `weight` is zero at the pinned
     (masked) unknowns, which are decoupled with unit curvature.
@@ -1204,7 +1227,7 @@ def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) ->
     """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`.
 
     At the optimum `g(x, theta) = grad_x J = 0`, so `dx = -H^-1 (dg/dtheta) dtheta`.
-    `H` (block tridiagonal) is assembled from the closed-form `(18, 18)` Hessians of
+    `H` (block tridiagonal) is assembled from the closed-form `(SEGMENT, SEGMENT)` Hessians of
     the per-segment energies in their unknowns (`_segment_hessian`) and solved by
     block Thomas; `(dg/dtheta) dtheta`, in the segment inputs `z = (x_i, x_i+1[:6],
     delta_i, h_i)`, is the Hessian on the pinned unknowns' part and, along `(delta_i,
@@ -1241,13 +1264,13 @@ def _implicit_jvp(primals, tangents):
     z = _segment_inputs(xe, deltas, h)
     dxe = jnp.where(mask, dfixed, 0.0)
     dz = _segment_inputs(dxe, ddeltas, dh)
-    # H (n-1, 18, 18) in the unknowns, and d(grad_u E_s) along the other inputs
-    hess, dgz = _segment_hessian(z, QUAD_ORDER, dz[:, 18:])
+    # H (n-1, SEGMENT, SEGMENT) in the unknowns, and d(grad_u E_s) along the other inputs
+    hess, dgz = _segment_hessian(z, QUAD_ORDER, dz[:, SEGMENT:])
     # ... and along the pinned unknowns (clamped ends), by the Hessian
-    dgz = dgz + jnp.einsum("sij,sj->si", hess, dz[:, :18])
+    dgz = dgz + jnp.einsum("sij,sj->si", hess, dz[:, :SEGMENT])
     dg = free * _key_gradient(dgz, x.shape) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
-    dx = -block_thomas(*_key_hessian(hess, free, mask), dg)
+    dx = -block_thomas(*_key_hessian(hess, free, mask), dg, local=BLOCK - 6)
     return x, dx
 
 
@@ -1256,7 +1279,7 @@ class MinimalAcceleration(AbstractCurve):
 
     **Fields:** `times`, `keys`; `bases` `(n-1, 4)`: each segment's chart, the midpoint
     `q_i Exp(delta_i / 2)` of its key step `delta_i = Log(q_i^-1 q_i+1)`; `coefficients`
-    `(n-1, 8, 3)`: `r(u)` per segment in that chart, `q = bases_i Exp(r(u))` (rotation
+    `(n-1, 9, 3)`: `r(u)` per segment in that chart, `q = bases_i Exp(r(u))` (rotation
     vector, power basis, `r(0) = -delta_i / 2`, `r(1) = delta_i / 2`); `velocities`,
     `accelerations` `(n, 3)`: body angular velocity and acceleration at the keys;
     `result`: an `optimistix.RESULTS`; `stats`: the solver's statistics (e.g.
@@ -1383,7 +1406,7 @@ def default_solver(dtype) -> BlockNewton:
     (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region, and chord steps that keep the last Hessian and its factorisation
     while the gradient contracts ten-fold per step; `careful=True`: a solve's first
-    Hessian takes 6 nodes, and from its second on (or from its first rejected or poorly
+    Hessian takes 7 nodes, and from its second on (or from its first rejected or poorly
     predicted step) the energy's 12, where `careful=False` takes 8 throughout
     (`BlockNewton`'s docstring: more of the solves with large key steps beside much
     shorter or longer intervals converge, and ordinary ones, which take one Hessian,
@@ -2208,7 +2231,7 @@ def _newton_solver(solver, dtype) -> BlockNewton | None:
     solver = _resolved_solver(solver, dtype)
     if not isinstance(solver, BlockNewton):
         return None
-    return dataclasses.replace(solver, hessian=_newton_hessian)
+    return dataclasses.replace(solver, hessian=_newton_hessian, local=BLOCK - 6)
 
 
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):

@@ -216,8 +216,8 @@ class BlockNewton(optx.AbstractMinimiser):
       there (under `jax.vmap` all members take it once one does). A solve that needs a
       second Hessian is a hard one: ordinary solves take one and then chord steps to
       the end. The minimal-acceleration fit's default solver has it on
-      (`default_solver`); its first Hessian then takes 6 nodes, later ones the energy's
-      12, in two groups of 6 (one compiled Hessian serves both), where `careful=False`
+      (`default_solver`); its first Hessian then takes 7 nodes, later ones the energy's
+      12, in two groups of 7 (one compiled Hessian serves both), where `careful=False`
       takes 8 throughout. Measured against the 8-node Hessian throughout, on random
       rotations at intervals `exp(U(0, ln s))`: 12 keys at `s = 100`, 11 of 12 sets
       converge against 6 of 12 (some at other stationary points: the energy is not
@@ -227,7 +227,8 @@ class BlockNewton(optx.AbstractMinimiser):
       5-150 degrees and intervals `10^U(-2, 0)`, all converge in 677 steps against 2756
       with 8 out of steps (with the 8-node first Hessian and the 12-node ones only after
       a failed step, as the option was first made; the fit's start was changed since).
-      Then the 6-node first Hessian and the 12-node ones from the second on, against
+      Then (with two bubbles per segment) the 6-node first Hessian and the 12-node ones
+      from the second on, against
       that (the fit's default solver, from the start of `_minimal._warm_start`):
       ordinary fits, which take one Hessian, in 0.79x the time (a vmapped chunk of 53
       fits of 20 keys), 0.92x (1000 keys) and 0.95x (10^4 keys; median ratios of
@@ -261,6 +262,16 @@ class BlockNewton(optx.AbstractMinimiser):
       costs 3-5% at 10-100 keys (a 10-key fit 1.39 against 1.35 ms in the same 5
       steps, alternating runs). Depths 2 and 3 gained nothing more at 60 degrees in a
       scratch test. Off by default here, where the step counts quoted are without it.
+    - `local`: the number of trailing unknowns of each block that are coupled only to
+      their own block and to the next block's leading unknowns (the bubbles of the
+      minimal-acceleration fit, which `fit_minimal_acceleration` sets); they are then
+      condensed out of every factorisation (`_banded._condensed_factor`), and the
+      sequential sweep runs on blocks of `b - local`. With the fit's three bubbles
+      (blocks of 15, 9 of them local), alternating runs in one process: a vmapped chunk
+      of 53 fits of 20 keys 0.90x the time (62.0 against 68.9 ms), 10^4 keys 0.95x; its
+      factorisation alone 6.2 against 8.4 ms, a solve 1.1 against 1.9 ms. (With two
+      bubbles, 12 of 6, it was 1.04x, 1.07x and 0.98x at 53 x 20, 1000 and 10^4 keys:
+      no gain, since LAPACK's inverse costs about the same per pivot of 6 as of 12.)
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
@@ -279,6 +290,7 @@ class BlockNewton(optx.AbstractMinimiser):
     reuse: float = 0.1
     careful: bool = False
     relax: bool = False
+    local: int = 0
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
         del fn, options, f_struct, tags
@@ -290,7 +302,10 @@ class BlockNewton(optx.AbstractMinimiser):
             blocks = jax.ShapeDtypeStruct(y.shape + y.shape[-1:], y.dtype)
             struct = (aux_struct, (blocks, blocks, blocks))
         grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), struct)
-        factors = () if self.hessian is None else (hessian[0], hessian[0])
+        factors = ()
+        if self.hessian is not None:  # (shapes only: `block_factor` is not traced here)
+            shapes = jax.eval_shape(functools.partial(block_factor, local=self.local), *hessian)
+            factors = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return _State(
             first_step=jnp.array(True),
             y_eval=y,
@@ -379,7 +394,7 @@ class BlockNewton(optx.AbstractMinimiser):
         eye = jnp.eye(diag.shape[-1], dtype=diag.dtype)
         if self.hessian is None:
             factors, factor_damping = (), damping
-            step = -block_thomas(diag + damping * eye, lower, upper, grad_new)
+            step = -block_thomas(diag + damping * eye, lower, upper, grad_new, self.local)
         else:
             # After an accepted chord step the kept factorisation serves (its damping
             # may be larger than the current one: a slightly shorter step); a new
@@ -387,7 +402,7 @@ class BlockNewton(optx.AbstractMinimiser):
             refactor = _any_member((state.fresh | ~accept) & ~state.terminate)
             factors = jax.lax.cond(
                 refactor,
-                lambda: block_factor(diag + damping * eye, lower, upper),
+                lambda: block_factor(diag + damping * eye, lower, upper, self.local),
                 lambda: state.factors,
             )
             factor_damping = jnp.where(refactor, damping, state.factor_damping)
