@@ -1,6 +1,9 @@
 """The default solver: `BlockNewton` and the exact segment Hessians it is given."""
 
 import functools
+import os
+import subprocess
+import sys
 import types
 from fractions import Fraction
 from math import factorial
@@ -531,6 +534,37 @@ def test_vmapped_fits_in_chunks_equal_single_fits(monkeypatch):
     eps = 1e-6
     diff = total(keys + eps * dk, rates + eps * dv) - total(keys - eps * dk, rates - eps * dv)
     np.testing.assert_allclose(slope, diff / (2 * eps), rtol=1e-6)
+
+
+_TWICE_ON_THREADS = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from quatjax import splines as qs
+q = np.random.default_rng(0).normal(size=(1000, 20, 4))
+keys = q / np.linalg.norm(q, axis=-1, keepdims=True)
+times = np.broadcast_to(np.arange(20.0), (1000, 20))
+for _ in range(2):
+    jax.block_until_ready(jax.vmap(qs.fit_minimal_acceleration)(times, keys).coefficients)
+print("done")
+"""
+
+
+def test_eager_vmapped_fits_on_threads_run_again():
+    """The eager 1000 x 20 batch on two threads, twice, in a new process: the second
+    call runs the two parts' one program concurrently (the first compiles it alone).
+    With the condensed bubble blocks inverted by LAPACK's batched `inv` it hung there,
+    every XLA worker idle (`_banded._gauss_jordan_inverse`); a hang fails here by the
+    timeout instead of stalling the suite."""
+    env = {**os.environ, "QUATJAX_FIT_THREADS": "2"}
+    out = subprocess.run(
+        [sys.executable, "-c", _TWICE_ON_THREADS],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "done", out.stderr[-2000:]
 
 
 def test_eager_vmapped_fits_split_over_cores(monkeypatch):

@@ -93,6 +93,27 @@ def _next(a: Array) -> Array:
     return jnp.concatenate([a[1:], jnp.zeros_like(a[:1])])
 
 
+def _gauss_jordan_inverse(m: Array) -> Array:
+    """`m^-1` of a batch `(..., b, b)` by Gauss-Jordan elimination without pivoting: `b`
+    rank-one updates of the whole batch at once. Meant for the condensed blocks of
+    `_condensed_factor`, diagonal blocks of a Hessian that is positive definite near the
+    optimum (where a step is poor, `BlockNewton` rejects it and damps the next).
+
+    Not LAPACK's batched `inv`: with it over all the blocks at once, two threads running
+    the fit's program (the eager fits on every core, `_minimal._on_cores`) hung in their
+    second call, every XLA worker idle, where `jax.lax.map` over 64 blocks at a time did
+    not for one fit of 10^4 keys, but did for the eager 1000 x 20 batch (~500 members
+    a thread, so ~10^4 blocks a call). Cause not found.
+    """
+    b = m.shape[-1]
+    a = jnp.concatenate([m, jnp.broadcast_to(jnp.eye(b, dtype=m.dtype), m.shape)], axis=-1)
+    for k in range(b):
+        row = a[..., k : k + 1, :] / a[..., k : k + 1, k : k + 1]
+        a = a - a[..., :, k : k + 1] * row
+        a = a.at[..., k : k + 1, :].set(row)
+    return a[..., b:]
+
+
 def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tuple[Array, ...]:
     """`block_factor` with the last `local` unknowns `b_j` of each block condensed out.
 
@@ -111,7 +132,7 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tu
     Returns the reduced system's `(C_j, M_j^-1)`, `L'`, `E`, `P`, `Q` and `D_nb`.
     """
     p = diag.shape[-1] - local
-    e = jnp.linalg.inv(diag[:, p:, p:])
+    e = _gauss_jordan_inverse(diag[:, p:, p:])
     d_nb, l_nb = diag[:, :p, p:], lower[:, :p, p:]
     pm, qm = e @ diag[:, p:, :p], e @ upper[:, p:, :p]
     d_red = diag[:, :p, :p] - d_nb @ pm - l_nb @ _previous(qm)

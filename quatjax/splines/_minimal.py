@@ -44,8 +44,9 @@ bubbles give 1.8e-7 at 90 degrees and 3.6e-6 at 120 (two: 1.6e-6 and 1.2e-5); fr
 degrees on the shooting found no Riemannian cubic near the fit there. The middle chart
 cost 1.02x the time of a vmapped chunk of 53 fits of 20 keys, 0.98x at 1000 keys and
 1.09x at 10^4 keys; the third bubble (blocks of 15 unknowns per key instead of 12, the
-bubbles condensed out of each factorisation: `BlockNewton.local`) 1.3-1.45x, 1.15-1.2x
-and 1.1-1.12x (alternating runs in one process, three sets). In the first chart three
+bubbles condensed out of each factorisation: `BlockNewton.local`) 1.31x, 1.10x and
+1.08x (alternating runs in one process; 1.36-1.62x, 1.17x and 1.20x without the
+condensation). In the first chart three
 and four bubbles had reached only 1.6e-4 and 3.3e-5 at 175 degrees (6 keys).
 
 Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose

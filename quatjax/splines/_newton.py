@@ -267,11 +267,15 @@ class BlockNewton(optx.AbstractMinimiser):
       minimal-acceleration fit, which `fit_minimal_acceleration` sets); they are then
       condensed out of every factorisation (`_banded._condensed_factor`), and the
       sequential sweep runs on blocks of `b - local`. With the fit's three bubbles
-      (blocks of 15, 9 of them local), alternating runs in one process: a vmapped chunk
-      of 53 fits of 20 keys 0.90x the time (62.0 against 68.9 ms), 10^4 keys 0.95x; its
-      factorisation alone 6.2 against 8.4 ms, a solve 1.1 against 1.9 ms. (With two
-      bubbles, 12 of 6, it was 1.04x, 1.07x and 0.98x at 53 x 20, 1000 and 10^4 keys:
-      no gain, since LAPACK's inverse costs about the same per pivot of 6 as of 12.)
+      (blocks of 15, 9 of them local), alternating runs in one process, with the local
+      blocks inverted by LAPACK: a vmapped chunk of 53 fits of 20 keys 0.90x the time
+      (62.0 against 68.9 ms), 10^4 keys 0.95x; its factorisation alone 6.2 against 8.4
+      ms, a solve 1.1 against 1.9 ms. (With two bubbles, 12 of 6, it was 1.04x, 1.07x
+      and 0.98x at 53 x 20, 1000 and 10^4 keys: no gain, since LAPACK's inverse costs
+      about the same per pivot of 6 as of 12.) The local blocks are now inverted by
+      batched Gauss-Jordan (`_banded._gauss_jordan_inverse`): the fit with three
+      bubbles then took 1.31x, 1.10x and 1.08x the time of two bubbles without
+      condensation, where without it three took 1.36-1.62x, 1.17x and 1.20x.
 
     `fn(y, args)` must return `(f, (grad, (diag, lower, upper)))`, or `(f, grad)`
     with `hessian` given (module docstring). Indefinite Hessians are allowed: a
