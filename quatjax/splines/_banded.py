@@ -101,9 +101,9 @@ def _gauss_jordan_inverse(m: Array) -> Array:
 
     Not LAPACK's batched `inv`: with it over all the blocks at once, two threads running
     the fit's program (the eager fits on every core, `_minimal._on_cores`) hung in their
-    second call, every XLA worker idle, where `jax.lax.map` over 64 blocks at a time did
-    not for one fit of 10^4 keys, but did for the eager 1000 x 20 batch (~500 members
-    a thread, so ~10^4 blocks a call). Cause not found.
+    second call, every XLA worker idle. `jax.lax.map` of it over 64 blocks at a time ran
+    one eager fit of 10^4 keys, but hung in the eager 1000 x 20 batch (~500 members a
+    thread, so ~10^4 blocks a call). Cause not found.
     """
     b = m.shape[-1]
     a = jnp.concatenate([m, jnp.broadcast_to(jnp.eye(b, dtype=m.dtype), m.shape)], axis=-1)

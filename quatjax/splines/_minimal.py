@@ -46,8 +46,8 @@ cost 1.02x the time of a vmapped chunk of 53 fits of 20 keys, 0.98x at 1000 keys
 1.09x at 10^4 keys; the third bubble (blocks of 15 unknowns per key instead of 12, the
 bubbles condensed out of each factorisation: `BlockNewton.local`) 1.31x, 1.10x and
 1.08x (alternating runs in one process; 1.36-1.62x, 1.17x and 1.20x without the
-condensation). In the first chart three
-and four bubbles had reached only 1.6e-4 and 3.3e-5 at 175 degrees (6 keys).
+condensation). In the first chart three and four bubbles had reached only 1.6e-4 and
+3.3e-5 at 175 degrees (6 keys).
 
 Energy: the residuals `sqrt(h w_g) alpha(u_g)` at Gauss-Legendre nodes, whose
 squares sum to J. Each touches the unknowns of two neighbouring keys only, so the
@@ -668,7 +668,7 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     """Residuals `(S, 3 QUAD_ORDER)` and the gradient `(S, SEGMENT)` of each segment's
     energy `E = |res|^2 / 2` in its `SEGMENT` unknowns (`z[:, :SEGMENT]`).
 
-    `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the 8
+    `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the `DATA`
     data of the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h`
     per u-derivative), then to the unknowns: the bubbles directly, each key's `omega`
     and `alpha` through the vector-Jacobian product of its end's `_end_data`. At

@@ -307,7 +307,7 @@ class BlockNewton(optx.AbstractMinimiser):
             struct = (aux_struct, (blocks, blocks, blocks))
         grad, hessian = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), struct)
         factors = ()
-        if self.hessian is not None:  # (shapes only: `block_factor` is not traced here)
+        if self.hessian is not None:  # (an abstract trace of the factorisation, for shapes)
             shapes = jax.eval_shape(functools.partial(block_factor, local=self.local), *hessian)
             factors = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return _State(
