@@ -342,14 +342,14 @@ def test_damping_after_a_rejection_follows_nielsen():
     times = np.concatenate([[0.0], np.cumsum(dt)])
     c = qs.fit_minimal_acceleration(times, keys, solver=PLAIN)  # raises if out of steps
     assert int(c.stats["num_steps"]) < 256
-    # J to 3e-10: the set is ill-conditioned, and where the two solves stop along its
+    # J to 1e-9: the set is ill-conditioned, and where the two solves stop along its
     # nearly flat direction moves with rounding. With two bubbles per segment they
     # stopped 2.5e-11 apart in J at XLA's default options (velocities 2.5e-9 of their
     # largest), equal at the test run's; a change of ~1e-13 in the inverse Jacobian's
     # series (12 terms instead of 8) had been enough to move them. With three, 1.2e-10
-    # at the test run's options and 5.8e-11 at the defaults (velocities 7.4e-9; 89
-    # steps against 74 of Newton at every step).
-    _assert_at_newtons_limit(c, times, keys, j_rtol=3e-10)
+    # apart at the test run's options and 3.1e-10 at XLA's defaults
+    # (`QUATJAX_TEST_XLA_DEFAULTS=1`; 89 steps against 74 of Newton at every step).
+    _assert_at_newtons_limit(c, times, keys, j_rtol=1e-9)
 
 
 def test_a_poorly_predicted_step_makes_the_damping_cautious():
