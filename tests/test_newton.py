@@ -212,7 +212,7 @@ def test_block_thomas_equals_the_dense_solve(b):
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
 
 
-@pytest.mark.parametrize("local", [m.BLOCK - 6, 2])
+@pytest.mark.parametrize("local", [m.BUBBLES, 2])
 def test_condensed_block_thomas_equals_the_dense_solve(local):
     """`local` trailing unknowns per block coupled only to their own block and to the
     next block's leading ones (the fit's bubbles) are condensed out before the sweep
@@ -246,7 +246,7 @@ def test_condensed_block_thomas_equals_the_dense_solve(local):
     hess = m._newton_hessian(y, problem)
     rhs = jnp.asarray(rng.normal(size=(N_KEYS, b)))
     plain = block_thomas(*hess, rhs)
-    condensed = block_thomas(*hess, rhs, local=m.BLOCK - 6)
+    condensed = block_thomas(*hess, rhs, local=m.BUBBLES)
     np.testing.assert_allclose(condensed, plain, rtol=0, atol=1e-10 * float(jnp.abs(plain).max()))
 
 

@@ -115,7 +115,8 @@ from ._so3 import body_rates, right_jacobian_solve
 
 N_BUBBLES = 3
 DEGREE = 5 + N_BUBBLES  # polynomial degree of r(u)
-BLOCK = 6 + 3 * N_BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
+BUBBLES = 3 * N_BUBBLES  # the bubbles' unknowns per key, local to the segment after it
+BLOCK = 6 + BUBBLES  # unknowns per key: omega, alpha, bubbles of the next segment
 SEGMENT = BLOCK + 6  # unknowns per segment: its first key's, its last key's omega and alpha
 DATA = 6 + N_BUBBLES  # Hermite data per segment (`_hermite_data`)
 QUAD_ORDER = 12  # Gauss-Legendre nodes per segment of the energy
@@ -1006,7 +1007,7 @@ def _unknown_scale(times: Array) -> Array:
         [
             jnp.broadcast_to(w, (n, 3)),
             jnp.broadcast_to(a, (n, 3)),
-            jnp.broadcast_to(b[:, None], (n, BLOCK - 6)),
+            jnp.broadcast_to(b[:, None], (n, BUBBLES)),
         ],
         axis=1,
     )
@@ -1271,7 +1272,7 @@ def _implicit_jvp(primals, tangents):
     dgz = dgz + jnp.einsum("sij,sj->si", hess, dz[:, :SEGMENT])
     dg = free * _key_gradient(dgz, x.shape) - dxe
     # H = F H_eff F + diag(mask), F = diag(free): masked unknowns are pinned.
-    dx = -block_thomas(*_key_hessian(hess, free, mask), dg, local=BLOCK - 6)
+    dx = -block_thomas(*_key_hessian(hess, free, mask), dg, local=BUBBLES)
     return x, dx
 
 
@@ -2232,7 +2233,7 @@ def _newton_solver(solver, dtype) -> BlockNewton | None:
     solver = _resolved_solver(solver, dtype)
     if not isinstance(solver, BlockNewton):
         return None
-    return dataclasses.replace(solver, hessian=_newton_hessian, local=BLOCK - 6)
+    return dataclasses.replace(solver, hessian=_newton_hessian, local=BUBBLES)
 
 
 def _solve(problem: _Problem, x0: Array, solver, max_steps: int, throw: bool):
