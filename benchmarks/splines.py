@@ -13,6 +13,7 @@ compile times are reported apart. Writes the tables (Markdown) to stdout, JSON t
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -199,22 +200,42 @@ def bench_fit(sizes, repeat: int):
 
 
 CHUNK = 50  # key sets per vmap in the chunked batch
+BATCH_ROUNDS = 3  # alternating rounds of the batch part, each variant and SciPy's loop
+
+
+def batch_data(batch: int, n: int):
+    data = [walk(n, 60, seed=1000 + i) for i in range(batch)]
+    return np.stack([d[0] for d in data]), np.stack([d[1] for d in data])
+
+
+def scipy_loop(times, keys):
+    for i in range(times.shape[0]):
+        RotationSpline(times[i], Rotation.from_quat(keys[i], scalar_first=True))
+
+
+def batch_rounds(fns: dict, rounds: int) -> dict:
+    """`{name}_s` (median seconds) and `{name}_speedup` (median of the rounds' ratios of
+    SciPy's loop to it) for each callable of `fns` but `"scipy"`, over alternating rounds
+    of all of them: SciPy's first loop in a process takes ~1.2x its later ones, and
+    this machine drifts between runs, so a loop timed once beside medians of the
+    others made the ratios up to ~1.4x too high."""
+    medians, per_round = interleaved_times(fns, rounds, block=2)
+    out = {"scipy_loop_s": medians["scipy"]}
+    for name in fns:
+        if name != "scipy":
+            ratios = [a / b for a, b in zip(per_round["scipy"], per_round[name], strict=True)]
+            out[f"{name}_s"], out[f"{name}_speedup"] = medians[name], statistics.median(ratios)
+    return out
 
 
 def bench_batch(batch: int, n: int):
-    data = [walk(n, 60, seed=1000 + i) for i in range(batch)]
-    times = np.stack([d[0] for d in data])
-    keys = np.stack([d[1] for d in data])
-    t0 = time.perf_counter()
-    for i in range(batch):
-        RotationSpline(times[i], Rotation.from_quat(keys[i], scalar_first=True))
-    t_scipy = time.perf_counter() - t0
+    times, keys = batch_data(batch, n)
 
     def one(tk):
         return qs.fit_minimal_acceleration(tk[0], tk[1]).coefficients
 
     tj, kj = jnp.asarray(times), jnp.asarray(keys)
-    out = {"batch": batch, "n": n, "scipy_loop_s": t_scipy}
+    out = {"batch": batch, "n": n}
     # one vmap over the whole batch (whose solves quatjax's batching rule runs in chunks
     # of ~1024 segments on CPU), and `lax.map` over vmaps of `CHUNK` members
     variants = {
@@ -223,6 +244,7 @@ def bench_batch(batch: int, n: int):
     }
     # and the one vmap in float32, JAX's default dtype (SciPy computes in float64)
     variants["vmap_float32"] = variants["vmap"]
+    fns = {"scipy": lambda: scipy_loop(times, keys)}
     for name, fn in variants.items():
         fit = jax.jit(fn, compiler_options=qs.compiler_options())
         dtype = jnp.float32 if name.endswith("float32") else tj.dtype
@@ -230,21 +252,21 @@ def bench_batch(batch: int, n: int):
         t0 = time.perf_counter()
         compiled = fit.lower(tn, kn).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
-        out[f"{name}_s"] = median_time(lambda: jax.block_until_ready(compiled(tn, kn)), 3)
-        out[f"{name}_speedup"] = t_scipy / out[f"{name}_s"]
+        fns[name] = functools.partial(
+            lambda c, t, k: jax.block_until_ready(c(t, k)), compiled, tn, kn
+        )
     # one eager vmap, whose fits quatjax runs in parts on one thread per core (CPU)
     eager = jax.vmap(lambda t, k: one((t, k)))
     t0 = time.perf_counter()
     jax.block_until_ready(eager(tj, kj))
     out["eager_first_s"] = time.perf_counter() - t0
-    out["eager_s"] = median_time(lambda: jax.block_until_ready(eager(tj, kj)), 3)
-    out["eager_speedup"] = t_scipy / out["eager_s"]
+    fns["eager"] = lambda: jax.block_until_ready(eager(tj, kj))
+    out.update(batch_rounds(fns, BATCH_ROUNDS))
     if jax.default_backend() == "cpu":
         devices = max(d for d in range(1, cpu_cores() + 1) if batch % d == 0)
         if devices > 1:
             out["sharded_devices"] = devices
             out.update(sharded_batch_in_new_process(batch, n, devices))
-            out["sharded_speedup"] = t_scipy / out["sharded_s"]
     return out
 
 
@@ -264,21 +286,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from splines import median_time, qs, walk
-data = [walk({n}, 60, seed=1000 + i) for i in range({batch})]
+from splines import BATCH_ROUNDS, batch_data, batch_rounds, qs, scipy_loop
+times, keys = batch_data({batch}, {n})
 shard = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), P("batch"))
-times = jax.device_put(jnp.asarray(np.stack([d[0] for d in data])), shard)
-keys = jax.device_put(jnp.asarray(np.stack([d[1] for d in data])), shard)
+tj = jax.device_put(jnp.asarray(times), shard)
+kj = jax.device_put(jnp.asarray(keys), shard)
 fit = jax.jit(
     jax.vmap(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients),
     compiler_options=qs.compiler_options(),
 )
 t0 = time.perf_counter()
-compiled = fit.lower(times, keys).compile()
+compiled = fit.lower(tj, kj).compile()
 compile_s = time.perf_counter() - t0
-run_s = median_time(lambda: jax.block_until_ready(compiled(times, keys)), 3)
+fns = {{"scipy": lambda: scipy_loop(times, keys),
+        "sharded": lambda: jax.block_until_ready(compiled(tj, kj))}}
+out = batch_rounds(fns, BATCH_ROUNDS)
 assert len(jax.devices()) == {devices}
-print(json.dumps({{"sharded_s": run_s, "sharded_compile_s": compile_s}}))
+out["sharded_scipy_loop_s"] = out.pop("scipy_loop_s")
+print(json.dumps({{**out, "sharded_compile_s": compile_s}}))
 """
 
 
@@ -523,7 +548,8 @@ def markdown(results) -> str:
     b = results["batch"]
     out.append(
         f"\nBatch: {b['batch']} curves x {b['n']} keys against a Python loop of SciPy "
-        f"({b['scipy_loop_s']:.2f} s): one vmapped fit (its solves in chunks of ~1024 "
+        f"({b['scipy_loop_s']:.2f} s; medians of {BATCH_ROUNDS} alternating rounds, the "
+        "ratios the medians of the rounds' ratios): one vmapped fit (its solves in chunks of ~1024 "
         f"segments) {b['vmap_s']:.2f} s "
         f"(compile, with `compiler_options()`, {b['vmap_compile_s']:.1f} s, "
         f"{b['vmap_speedup']:.2f}x); vmaps of {CHUNK} "
@@ -544,7 +570,8 @@ def markdown(results) -> str:
         + (
             f"; the one vmapped fit with its batch axis sharded over {b['sharded_devices']} "
             "CPU devices, one per core (`--xla_force_host_platform_device_count="
-            f"{b['sharded_devices']}`, a new process), {b['sharded_s']:.2f} s (compile "
+            f"{b['sharded_devices']}`, a new process, against SciPy's loop there, "
+            f"{b['sharded_scipy_loop_s']:.2f} s), {b['sharded_s']:.2f} s (compile "
             f"{b['sharded_compile_s']:.1f} s, {b['sharded_speedup']:.2f}x)"
             if "sharded_s" in b
             else ""
