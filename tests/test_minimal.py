@@ -215,8 +215,9 @@ def test_energy_on_segments_is_the_sampled_quadrature(step):
         forward = jax.jvp(lambda a, b, how=how: at(a, b, how), args, d)[1]
         np.testing.assert_allclose(reverse, forward, rtol=1e-12)
         np.testing.assert_allclose(forward, central, rtol=1e-8)
-    with pytest.raises(ValueError, match="`order` must be a positive integer, got 0"):
-        qs.energy(c, 0)
+    for order in (0, True, 2.0, "8"):  # not a positive integer (a bool is not a count)
+        with pytest.raises(ValueError, match=f"`order` must be a positive integer, got {order!r}"):
+            qs.energy(c, order)
 
 
 def test_bad_input():

@@ -5,7 +5,6 @@ from __future__ import annotations
 import abc
 import functools
 import inspect
-import operator
 
 import equinox as eqx
 import jax
@@ -326,13 +325,7 @@ def energy(curve: AbstractCurve, order: int = 16) -> Float[Array, ""]:
     velocity jumps) are not counted: within each segment slerp has `J = 0`.
     Barr et al.'s S^3 "tangential acceleration" energy is `J / 4`.
     """
-    try:
-        nodes = operator.index(order)
-    except TypeError:
-        nodes = 0
-    if nodes < 1:
-        raise ValueError(f"`order` must be a positive integer, got {order!r}.")
-    return curve._energy(nodes)
+    return curve._energy(_base.check_count(order, "order", 1))
 
 
 @compiled
