@@ -20,7 +20,7 @@ import quatjax as qj
 from quatjax import splines as qs
 from quatjax._jacobians import coefficient_table, coefficients
 from quatjax.splines import _minimal as m
-from quatjax.splines._banded import block_factor, block_solve, block_thomas
+from quatjax.splines._banded import CondensedFactors, block_factor, block_solve, block_thomas
 from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import (
     _relaxed,
@@ -229,7 +229,7 @@ def test_condensed_block_thomas_equals_the_dense_solve(local):
     dense = _dense_blocks(blocks)
     jblocks = [jnp.asarray(x) for x in blocks]
     factors = block_factor(*jblocks, local=local)
-    assert len(factors) == 7 and factors[0].shape == (n, p, p)
+    assert isinstance(factors, CondensedFactors) and factors.reduced.c.shape == (n, p, p)
     for seed in (0, 1):
         rhs = np.random.default_rng(seed).normal(size=(n, b))
         want = np.linalg.solve(dense, rhs.reshape(-1))

@@ -9,7 +9,7 @@ system is O(n^3 b^3): at 10^4 keys with 15 unknowns per key, 3.4e15 flops.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -53,12 +53,35 @@ def _inverse(m: Array) -> Array:
     return jnp.stack(cols, axis=-1) / jnp.dot(m[0], cols[0])
 
 
-def block_factor(diag: Array, lower: Array, upper: Array, local: int = 0) -> tuple[Array, ...]:
+class ThomasFactors(NamedTuple):
+    """`block_factor` of a block-tridiagonal system: `c` `(n, b, b)` the `C_j = M_j^-1 U_j`,
+    `m_inv` `(n, b, b)` the inverted pivots `M_j^-1`, `M_j = D_j - L_j C_j-1`."""
+
+    c: Array
+    m_inv: Array
+
+
+class CondensedFactors(NamedTuple):
+    """`block_factor` with the last `local` unknowns of each block condensed out
+    (`_condensed_factor`): the reduced system's factors and lower blocks, and `E_j`,
+    `P_j`, `Q_j` and `D_nb` of the condensation."""
+
+    reduced: ThomasFactors
+    l_red: Array
+    e: Array
+    pm: Array
+    qm: Array
+    d_nb: Array
+
+
+def block_factor(
+    diag: Array, lower: Array, upper: Array, local: int = 0
+) -> ThomasFactors | CondensedFactors:
     """Block Thomas elimination of `L_j x_j-1 + D_j x_j + U_j x_j+1 = r_j`, for `block_solve`.
 
-    Returns `C_j = M_j^-1 U_j` and `M_j^-1`, with the pivots `M_j = D_j - L_j C_j-1`.
-    With `local > 0`, the last `local` unknowns of each block are condensed out first
-    (`_condensed_factor`); the caller promises their structure.
+    Returns `ThomasFactors`: `C_j = M_j^-1 U_j` and `M_j^-1`, with the pivots `M_j = D_j -
+    L_j C_j-1`. With `local > 0`, the last `local` unknowns of each block are condensed out
+    first (`_condensed_factor`, `CondensedFactors`); the caller promises their structure.
     Factoring once and solving many right-hand sides costs ~6 ms and ~0.45 ms per
     solve for 1000 blocks of 12 x 12 (float64, CPU), where `BlockNewton` re-solves
     with a kept Hessian; equal to LU solves of each pivot to ~1e-15 (relative).
@@ -80,7 +103,7 @@ def block_factor(diag: Array, lower: Array, upper: Array, local: int = 0) -> tup
 
     b = diag.shape[-1]
     _, factors = jax.lax.scan(forward, jnp.zeros((b, b), diag.dtype), (diag, lower, upper))
-    return factors
+    return ThomasFactors(*factors)
 
 
 def _previous(a: Array) -> Array:
@@ -114,7 +137,7 @@ def _gauss_jordan_inverse(m: Array) -> Array:
     return a[..., b:]
 
 
-def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tuple[Array, ...]:
+def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> CondensedFactors:
     """`block_factor` with the last `local` unknowns `b_j` of each block condensed out.
 
     Each block's unknowns are `x_j = (n_j, b_j)`, where `b_j` is coupled only to its own
@@ -129,7 +152,7 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tu
 
     and then `b_j = E_j r_b_j - P_j n_j - Q_j n_j+1`. The `B_j` are inverted all at
     once, outside the sweep, and the sweep runs on the smaller blocks of `n`.
-    Returns the reduced system's `(C_j, M_j^-1)`, `L'`, `E`, `P`, `Q` and `D_nb`.
+    Returns the reduced system's factors and `L'`, and `E`, `P`, `Q` and `D_nb`.
     """
     p = diag.shape[-1] - local
     e = _gauss_jordan_inverse(diag[:, p:, p:])
@@ -138,13 +161,13 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> tu
     d_red = diag[:, :p, :p] - d_nb @ pm - l_nb @ _previous(qm)
     l_red = lower[:, :p, :p] - l_nb @ _previous(pm)
     u_red = upper[:, :p, :p] - d_nb @ qm
-    return (*block_factor(d_red, l_red, u_red), l_red, e, pm, qm, d_nb)
+    return CondensedFactors(block_factor(d_red, l_red, u_red), l_red, e, pm, qm, d_nb)
 
 
-def block_solve(factors: tuple[Array, ...], lower: Array, rhs: Array) -> Array:
+def block_solve(factors: ThomasFactors | CondensedFactors, lower: Array, rhs: Array) -> Array:
     """Solve with the `block_factor` of `(diag, lower, upper)` for `rhs` `(n, b)`."""
-    if len(factors) > 2:  # condensed (`_condensed_factor`)
-        reduced, (l_red, e, pm, qm, d_nb) = factors[:2], factors[2:]
+    if isinstance(factors, CondensedFactors):
+        reduced, l_red, e, pm, qm, d_nb = factors
         p = l_red.shape[-1]
         eb = jnp.einsum("nij,nj->ni", e, rhs[:, p:])
         l_nb = lower[:, :p, p:]

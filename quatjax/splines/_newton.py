@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._banded import block_factor, block_solve, block_thomas
+from ._banded import CondensedFactors, ThomasFactors, block_factor, block_solve, block_thomas
 
 
 @jax.custom_batching.custom_vmap
@@ -101,7 +101,8 @@ class _State(eqx.Module):
     f: Float[Array, ""]
     grad: Array
     hessian: tuple[Array, Array, Array]
-    factors: tuple[Array, Array]  # block_factor of hessian + factor_damping I (chord steps)
+    # block_factor of hessian + factor_damping I (chord steps); () without `hessian`
+    factors: ThomasFactors | CondensedFactors | tuple[()]
     factor_damping: Float[Array, ""]
     damping: Float[Array, ""]
     predicted: Float[Array, ""]  # the model's change of f along y_eval - y
