@@ -88,7 +88,7 @@ from .._algebra import _mul
 from .._base import as_float, check_count
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
-from .._jacobians import coefficient_table, coefficients, inverse_coefficient
+from .._jacobians import _with_skew, coefficient_table, coefficients, inverse_coefficient
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
@@ -187,29 +187,48 @@ def _end_data(rho: Array, w: Array, a: Array) -> tuple[Array, Array]:
     return rdot, right_jacobian_solve(rho, a - curv)
 
 
-def _segment_coefficients(delta: Array, h: Array, left: Array, right: Array) -> Array:
-    """Power-basis coefficients `(..., DEGREE + 1, 3)` of `r(u)` on one segment, in the
-    chart at its midpoint (`r(0) = -delta / 2`, `r(1) = delta / 2`).
+# Layout of one segment's inputs `z`: the first key's unknowns, the last key's
+# omega and alpha, the relative rotation vector and the interval.
+_Z_LEFT = slice(0, BLOCK)
+_Z_RIGHT = slice(BLOCK, BLOCK + 6)
+_Z_DELTA = slice(BLOCK + 6, BLOCK + 9)
+_Z_SIZE = BLOCK + 10
 
-    `left`: the `(BLOCK,)` unknowns at the segment's first key (its bubbles are
-    `left[6:]`); `right`: the first 6 unknowns (`omega`, `alpha`) at its last key.
-    """
-    half = 0.5 * delta
-    bubbles = left[..., 6:]
-    rdot0, rddot0 = _end_data(-half, left[..., 0:3], left[..., 3:6])
-    rdot1, rddot1 = _end_data(half, right[..., 0:3], right[..., 3:6])
-    hh = h[..., None]
-    data = [
-        -half,
-        hh * rdot0,
-        hh * hh * rddot0,
-        half,
-        hh * rdot1,
-        hh * hh * rddot1,
-    ]
-    data += [bubbles[..., 3 * k : 3 * k + 3] for k in range(N_BUBBLES)]
-    data = jnp.stack(data, axis=-2)  # (..., 6 + N_BUBBLES, 3)
-    return jnp.einsum("kj,...jc->...kc", jnp.asarray(_HERMITE, delta.dtype), data)
+
+def _ends(z: Array) -> tuple[Array, Array, Array]:
+    """`(rho, omega, alpha)`, each `(2, S, 3)`, of the segments' two ends: `rho = -+delta
+    / 2` and the left and right keys' unknowns. Both ends as one array, so that each of
+    their computations (and its derivatives) is traced once: a jitted gradient of a sample
+    and `energy` through the fit of 8 keys compiled in 15.5-16.5 s against 21.1-21.6 s
+    with the ends apart (14.3-15.7 s in the chart at each segment's first key, whose left
+    end's data are linear; new processes, alternating)."""
+    half = 0.5 * z[:, _Z_DELTA]
+    rho = jnp.stack([-half, half])
+    w = jnp.stack([z[:, 0:3], z[:, BLOCK : BLOCK + 3]])
+    return rho, w, jnp.stack([z[:, 3:6], z[:, BLOCK + 3 : SEGMENT]])
+
+
+def _end(x: Array) -> Array:
+    """`(rdot, rddot)` `(6,)` from `(rho, omega, alpha)` `(9,)` (`_end_data`)."""
+    return jnp.concatenate(_end_data(x[0:3], x[3:6], x[6:9]))
+
+
+def _hermite_data(z: Array, rdot: Array, rddot: Array) -> Array:
+    """The `DATA` data `(S, DATA, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
+    from `rdot`, `rddot` `(2, S, 3)` at its two ends (`_end_data` of `_ends`)."""
+    hh = z[:, -1:]
+    half = 0.5 * z[:, _Z_DELTA]
+    ends = [hh * rdot[0], hh * hh * rddot[0], half, hh * rdot[1], hh * hh * rddot[1]]
+    bubbles = [z[:, 6 + 3 * k : 9 + 3 * k] for k in range(N_BUBBLES)]
+    return jnp.stack([-half, *ends, *bubbles], axis=1)
+
+
+def _segment_coefficients(z: Array) -> Array:
+    """Power-basis coefficients `(S, DEGREE + 1, 3)` of `r(u)` on each segment of the inputs
+    `z` `(S, _Z_SIZE)`, in the chart at its midpoint (`r(0) = -delta / 2`, `r(1) = delta /
+    2`): the basis `_HERMITE` applied to the segment's `_hermite_data`."""
+    data = _hermite_data(z, *_end_data(*_ends(z)))
+    return jnp.einsum("kj,sjc->skc", jnp.asarray(_HERMITE, z.dtype), data)
 
 
 def _segment_alpha(coeffs: Array, h: Array, u: Array) -> Array:
@@ -219,19 +238,11 @@ def _segment_alpha(coeffs: Array, h: Array, u: Array) -> Array:
     return body_rates(r, dr / hh, ddr / (hh * hh))[1]
 
 
-# Layout of one segment's inputs `z`: the first key's unknowns, the last key's
-# omega and alpha, the relative rotation vector and the interval.
-_Z_LEFT = slice(0, BLOCK)
-_Z_RIGHT = slice(BLOCK, BLOCK + 6)
-_Z_DELTA = slice(BLOCK + 6, BLOCK + 9)
-_Z_SIZE = BLOCK + 10
-
-
 def _one_segment(z: Array, order: int = QUAD_ORDER) -> Array:
     """Weighted residuals `sqrt(h w_g) alpha(u_g)` `(order * 3,)` of one segment."""
     nodes, weights = gauss_legendre(order, z.dtype)
     h = z[-1]
-    c = _segment_coefficients(z[_Z_DELTA], h, z[_Z_LEFT], z[_Z_RIGHT])
+    c = _segment_coefficients(z[None])[0]
     alpha = _segment_alpha(c, h, nodes)
     return (jnp.sqrt(h * weights)[:, None] * alpha).reshape(-1)
 
@@ -536,24 +547,6 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     return w.at[..., 0:3, 6:9].add(ra).at[..., 6:9, 0:3].add(jnp.swapaxes(ra, -1, -2))
 
 
-def _ends(z: Array) -> tuple[Array, Array, Array]:
-    """`(rho, omega, alpha)`, each `(2, S, 3)`, of the segments' two ends: `rho = -+delta
-    / 2` and the left and right keys' unknowns. Both ends as one array, so that each of
-    their computations (and its derivatives) is traced once: a jitted gradient of a sample
-    and `energy` through the fit of 8 keys compiled in 15.5-16.5 s against 21.1-21.6 s
-    with the ends apart (14.3-15.7 s in the chart at each segment's first key, whose left
-    end's data are linear; new processes, alternating)."""
-    half = 0.5 * z[:, _Z_DELTA]
-    rho = jnp.stack([-half, half])
-    w = jnp.stack([z[:, 0:3], z[:, BLOCK : BLOCK + 3]])
-    return rho, w, jnp.stack([z[:, 3:6], z[:, BLOCK + 3 : SEGMENT]])
-
-
-def _end(x: Array) -> Array:
-    """`(rdot, rddot)` `(6,)` from `(rho, omega, alpha)` `(9,)` (`_end_data`)."""
-    return jnp.concatenate(_end_data(x[0:3], x[3:6], x[6:9]))
-
-
 def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
     """`d alpha / d r'` `(S, 3, 3)` at `(r, r', 0)`, and `(c3, a, b, a', b')` at `s = r.r`
     (`c3 = 2 b' s + b`) for `_velocity_curvature`.
@@ -601,9 +594,8 @@ def _velocity_curvature(r: Array, lam: Array, coef: tuple[Array, ...]) -> Array:
 def _inverse_right_jacobian(delta: Array) -> Array:
     """`J_r(delta)^-1 = I + K / 2 + c(s) K^2` `(..., 3, 3)`, `K = [delta]x`, `s = |delta|^2`
     (`_so3.right_jacobian_solve` as a matrix)."""
-    k = _skew(delta)
-    c = inverse_coefficient(jnp.sum(delta * delta, axis=-1))[..., None, None]
-    return jnp.eye(3, dtype=delta.dtype) + 0.5 * k + c * (k @ k)
+    s = jnp.sum(delta * delta, axis=-1)
+    return _with_skew(delta, s, 0.5, inverse_coefficient(s))
 
 
 def _end_jacobian(rho: Array, rdot: Array) -> tuple[Array, Array, tuple[Array, ...]]:
@@ -653,16 +645,6 @@ def _from_nodes(basis, factor: Array, grad_y: Array) -> Array:
     `(S, m, l)`, node gradients back to the Hermite data."""
     scaled = grad_y * factor[:, None, :, None]
     return jnp.einsum("dgm,sgdl->sml", jnp.asarray(basis, grad_y.dtype), scaled)
-
-
-def _hermite_data(z: Array, rdot: Array, rddot: Array) -> Array:
-    """The `DATA` data `(S, DATA, 3)` of each segment's basis (`_hermite_matrix`), u-derivatives,
-    from `rdot`, `rddot` `(2, S, 3)` at its two ends (`_end_data` of `_ends`)."""
-    hh = z[:, -1:]
-    half = 0.5 * z[:, _Z_DELTA]
-    ends = [hh * rdot[0], hh * hh * rddot[0], half, hh * rdot[1], hh * hh * rddot[1]]
-    bubbles = [z[:, 6 + 3 * k : 9 + 3 * k] for k in range(N_BUBBLES)]
-    return jnp.stack([-half, *ends, *bubbles], axis=1)
 
 
 def _segment_gradient(z: Array) -> tuple[Array, Array]:
@@ -929,9 +911,7 @@ class _Problem(eqx.Module):
         return jnp.where(self.mask, self.fixed, x)
 
     def coefficients(self, x: Array) -> Array:
-        x = self.effective(x)
-        h = jnp.diff(self.times)
-        return _segment_coefficients(self.deltas, h, x[:-1], x[1:, :6])
+        return _segment_coefficients(self.segment_inputs(x))
 
     def segment_inputs(self, x: Array) -> Array:
         """The per-segment inputs `z` `(n-1, _Z_SIZE)` of the unknowns `x` (fixed ones applied)."""
@@ -2090,10 +2070,10 @@ def _warm_start(problem: _Problem) -> Array:
     n, dtype = problem.keys.shape[0], problem.keys.dtype
     h = jnp.diff(times)
     d = problem.deltas  # (n-1, 3)
-    a_j, b_j, _, _ = coefficients(jnp.sum(d * d, axis=-1))
-    k = _skew(d)
+    s = jnp.sum(d * d, axis=-1)
+    a_j, b_j, _, _ = coefficients(s)
     eye = jnp.eye(3, dtype=dtype)
-    jac = eye - a_j[:, None, None] * k + b_j[:, None, None] * (k @ k)  # J_r(d_i)
+    jac = _with_skew(d, s, -a_j, b_j)  # J_r(d_i)
     jac_inv = _inverse_right_jacobian(d)
     zero1 = jnp.zeros((1,), dtype)
     a = jnp.concatenate([zero1, 1.0 / h])  # 1/h_i-1 (none at the first key)
