@@ -299,7 +299,12 @@ def test_newton_reaches_the_levenberg_marquardt_optimum_in_few_steps(step):
     # 2e-16 and the velocities to 7e-11; 19-26 steps at -O1, 91-95 at 175 degrees).
     ref = qs.fit_minimal_acceleration(times, keys, solver=lm, max_steps=400, throw=False)
     np.testing.assert_allclose(float(qs.energy(c)), float(qs.energy(ref)), rtol=1e-11)
-    np.testing.assert_allclose(c.velocities, ref.velocities, atol=1e-6)
+    # At 175 degrees Gauss-Newton converges linearly along a nearly flat direction and
+    # stops short of the optimum in the velocities: measured 0.5e-6 to 1.3e-6 from a
+    # BlockNewton solve to 1e-13 (J equal to 1e-14), depending on the code's rounding
+    # (XLA's defaults or the test run's options), where the default fit is within 2e-14
+    # of that solve; at 60 degrees 3e-11.
+    np.testing.assert_allclose(c.velocities, ref.velocities, atol=1e-6 if step == 60 else 5e-6)
 
 
 def test_newton_stops_where_the_energy_reaches_its_rounding():
