@@ -1008,3 +1008,53 @@ def test_relaxed_chord_steps_reach_the_same_curve():
         y0 = jnp.full(_TOY_SHAPE, 2.0)
         sol = optx.minimise(lambda y, a: (f(y), jax.grad(f)(y)), newton, y0, has_aux=True)
         np.testing.assert_allclose(jax.grad(f)(sol.value), 0.0, atol=1e-9)
+
+
+def _well_energy(y, args=None):
+    """A block-tridiagonal energy of `y` `(6, 3)` whose last unknown per block is local (the
+    structure `BlockNewton(local=1)` condenses): a double well `(y_j2^2 - 1)^2 / 4` coupled
+    to its own block's first unknown only."""
+    del args
+    c = jnp.asarray(np.random.default_rng(5).normal(size=(6, 2)))
+    n = y[:, :2]
+    d = n[1:] - n[:-1]
+    well = 0.25 * (y[:, 2] ** 2 - 1.0) ** 2 + 0.1 * y[:, 2] * y[:, 0]
+    return jnp.sum((n - c) ** 2) + 0.5 * jnp.sum(d**4) + jnp.sum(well)
+
+
+def _well_blocks(y, args=None):
+    n, b = y.shape
+    h = jax.hessian(_well_energy)(y).reshape(n, b, n, b)
+    i = jnp.arange(n)
+    zero = jnp.zeros((1, b, b))
+    lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
+    upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
+    return h[i, :, i, :], lower, upper
+
+
+def test_condensed_newton_recovers_from_a_singular_local_block():
+    """The condensed factorisation inverts the local blocks without pivoting
+    (`_banded._gauss_jordan_inverse`). Started where every local block of the first damped
+    Hessian, `3 y^2 - 1 + lambda`, is zero to rounding (the whole system is not singular),
+    its first step is far out (measured: 93.5 from pivots of ~1e-17, the plain
+    factorisation's 93.6, with the minimum ~1 away); the trust region rejects it and damps,
+    and the solve reaches the same minimum, in the same steps (18, 5 rejected), as the
+    plain factorisation (LAPACK's pivoted inverse)."""
+    damping = qs.BlockNewton(rtol=1e-10, atol=1e-10).initial_damping
+    y0 = jnp.zeros((6, 3)).at[:, 2].set(np.sqrt((1.0 - damping) / 3.0))
+    diag = _well_blocks(y0)[0]
+    assert float(jnp.max(jnp.abs(diag[:, 2, 2] + damping))) < 1e-15  # singular, damped
+
+    def solve(local):
+        newton = qs.BlockNewton(rtol=1e-10, atol=1e-10, hessian=_well_blocks, local=local)
+        fn = lambda y, a: (_well_energy(y), jax.grad(_well_energy)(y))  # noqa: E731
+        return optx.minimise(fn, newton, y0, has_aux=True, max_steps=200)
+
+    condensed, plain = solve(1), solve(0)
+    np.testing.assert_allclose(jax.grad(_well_energy)(condensed.value), 0.0, atol=1e-8)
+    h = _dense_blocks([np.asarray(x) for x in _well_blocks(condensed.value)])
+    assert np.linalg.eigvalsh(h).min() > 0  # a minimum
+    assert np.all(np.abs(np.abs(condensed.value[:, 2]) - 1.0) < 0.2)  # in the wells
+    np.testing.assert_allclose(condensed.value, plain.value, atol=1e-8)
+    assert int(condensed.stats["num_steps"]) == int(plain.stats["num_steps"])
+    assert int(condensed.stats["num_accepted_steps"]) < int(condensed.stats["num_steps"])
