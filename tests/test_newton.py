@@ -851,8 +851,14 @@ def _toy_energy(y, c=None):
 
 def _toy_blocks(y, c=None):
     """`_toy_energy`'s Hessian as `(diag, lower, upper)`."""
-    n, b = _TOY_SHAPE
-    h = jax.hessian(_toy_energy)(y, c).reshape(n, b, n, b)
+    return _hessian_blocks(_toy_energy, y, c)
+
+
+def _hessian_blocks(energy, y, *args):
+    """`jax.hessian(energy)(y, *args)` of a block-tridiagonal energy of `y` `(n, b)` as
+    `(diag, lower, upper)`."""
+    n, b = y.shape
+    h = jax.hessian(energy)(y, *args).reshape(n, b, n, b)
     i = jnp.arange(n)
     zero = jnp.zeros((1, b, b))
     lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
@@ -1023,13 +1029,7 @@ def _well_energy(y, args=None):
 
 
 def _well_blocks(y, args=None):
-    n, b = y.shape
-    h = jax.hessian(_well_energy)(y).reshape(n, b, n, b)
-    i = jnp.arange(n)
-    zero = jnp.zeros((1, b, b))
-    lower = jnp.concatenate([zero, h[i[1:], :, i[:-1], :]])
-    upper = jnp.concatenate([h[i[:-1], :, i[1:], :], zero])
-    return h[i, :, i, :], lower, upper
+    return _hessian_blocks(_well_energy, y)
 
 
 def test_condensed_newton_recovers_from_a_singular_local_block():
