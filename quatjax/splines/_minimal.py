@@ -421,8 +421,7 @@ def _segment_jacobian(z: Array) -> Array:
     dend = jax.vmap(jax.jacfwd(_end))(jnp.concatenate([rho, w, a], axis=-1).reshape(-1, 9))
     dleft, dright = dend.reshape(2, -1, 6, 9)
     # (r, r', r'') in time at every node: basis values, then 1/h per u-derivative
-    scale = _per_order(h)  # (S, 3)
-    y = jnp.einsum("dgm,sml->sgdl", phi, _hermite_data(z, rdot, rddot)) * scale[:, None, :, None]
+    scale, y = _node_values(z, _basis_at_nodes(), _hermite_data(z, rdot, rddot))
     ys = y.reshape(*y.shape[:2], 9)
     alpha = _node_alpha(ys)  # (S, g, 3)
     jac_y = _node_alpha_jacobian(ys)  # (S, g, k, d, l): d alpha_k / d (r, r', r'')_d,l
@@ -871,7 +870,7 @@ def _segments(z: Array) -> Array:
     The custom JVP computes each segment's small `(3 QUAD_ORDER, _Z_SIZE)` Jacobian once
     (`_segment_jacobian`) and applies it to the tangents. Under `jax.linearize`, as
     optimistix's least-squares solvers use it, the Jacobians are computed once per
-    step and every Jacobian-vector product (the banded solver probes 36 of them,
+    step and every Jacobian-vector product (the banded solver probes `3 BLOCK` of them,
     plus their transposes) is a small batched matmul. Differentiating the
     residuals as one function instead re-ran the nonlinear segment code in every
     product: 0.65 s per step at 1000 keys against ~0.05 s.
