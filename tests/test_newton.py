@@ -212,6 +212,16 @@ def test_block_thomas_equals_the_dense_solve(b):
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
 
 
+def test_block_tridiagonal_transpose_is_the_dense_transpose():
+    """`BlockTridiagonal.transpose` (lineax's transposed solves) moves each off-diagonal
+    block to the other side, transposed."""
+    rng = np.random.default_rng(3)
+    blocks = [rng.normal(size=(5, 3, 3)) for _ in range(3)]
+    blocks[1][0], blocks[2][-1] = 0.0, 0.0
+    state, _ = qs.BlockTridiagonal().transpose(tuple(jnp.asarray(x) for x in blocks), {})
+    np.testing.assert_array_equal(_dense_blocks(state), _dense_blocks(blocks).T)
+
+
 @pytest.mark.parametrize("local", [m.BUBBLES, 2])
 def test_condensed_block_thomas_equals_the_dense_solve(local):
     """`local` trailing unknowns per block coupled only to their own block and to the

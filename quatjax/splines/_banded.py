@@ -229,9 +229,7 @@ class BlockTridiagonal(lx.AbstractLinearSolver):
         diag, lower, upper = state
         t = lambda m: jnp.swapaxes(m, -1, -2)  # noqa: E731
         # (A^T)[j, j-1] = A[j-1, j]^T = U_{j-1}^T and (A^T)[j, j+1] = L_{j+1}^T.
-        new_lower = jnp.concatenate([jnp.zeros_like(upper[:1]), t(upper[:-1])])
-        new_upper = jnp.concatenate([t(lower[1:]), jnp.zeros_like(lower[:1])])
-        return (t(diag), new_lower, new_upper), options
+        return (t(diag), _previous(t(upper)), _next(t(lower))), options
 
     def conj(self, state, options: dict[str, Any]):
         return state, options
