@@ -1433,6 +1433,7 @@ def fit_minimal_acceleration(
     solver: Any = None,
     max_steps: int | None = 256,
     throw: bool = True,
+    pieces: int = 1,
 ) -> MinimalAcceleration:
     """Fit the interpolating rotation curve of least angular acceleration.
 
@@ -1457,6 +1458,15 @@ def fit_minimal_acceleration(
       start, reported unsolved), or `None` for none (optimistix solvers only).
     - `throw`: raise if the solve does not converge (also under `jit`); with
       `False`, inspect `curve.result`.
+    - `pieces`: a positive integer, the polynomial pieces (charts) per key interval.
+      With `m > 1` each interval is cut evenly at `m - 1` knots whose rotations are
+      unknowns too (`_pieces`), and the curve is C2 and of least `J` through keys and
+      knots alike: for key sets on which the curve spins once around between keys
+      (a long interval beside short ones at large steps), where one chart per
+      interval stops far above the optimum (README: Status). The curve's `times` and
+      `keys` then hold the knots too (every `m`-th row a key) and `stats` the knots'
+      BFGS steps (`num_knot_steps`); the fit takes ~10-100 times as long, and a
+      gradient through it compiles far more slowly.
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;
@@ -1496,8 +1506,14 @@ def fit_minimal_acceleration(
     v1 = _end_velocity(end_velocity, "end_velocity", dtype)
     n = keys.shape[0] if keys.ndim == 2 else 0
     mask = _end_mask(max(n, 2), clamp)
+    pieces = check_count(pieces, "pieces", 1)
     if _is_jaxopt(solver):
         solver = _ByFields(solver)
+    if pieces > 1:
+        masks = (mask, _end_mask(max(pieces * (n - 1) + 1, 2), clamp))
+        curve = _fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces)
+        unsolved = curve.result != optx.RESULTS.successful
+        return _thrown(curve, unsolved, solver, max_steps) if throw else curve
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
     alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
@@ -1536,13 +1552,7 @@ def _top_level_fit(backend: str):
         if _maybe(failed):
             messages = _failure_messages(failed, index, times, keys, v0, v1)
             curve = _branched_error_if(curve, failed, index, messages)
-        if throw and _maybe(unsolved):
-            if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
-                curve = _raise_unsolved(curve, unsolved, solver)
-            else:  # concrete: optimistix's message, with the solve's own account
-                message = _unsolved_message(curve, max_steps, solver)
-                curve = eqx.error_if(curve, unsolved, message)
-        return curve
+        return _thrown(curve, unsolved, solver, max_steps) if throw else curve
 
     fit.program, fit.compiler_options = program, options
     return fit
@@ -1929,10 +1939,36 @@ def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> Mini
     return curve
 
 
+@compiled
+def _fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
+    """`fit_minimal_acceleration(..., pieces=pieces)`: checks by `equinox.error_if`,
+    the result reported; `masks`: `_end_mask` of the keys and of keys and knots."""
+    from ._pieces import fit_in_pieces  # it builds on this module
+
+    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, eqx.error_if)
+    return fit_in_pieces(times, unflip(keys), masks, v0, v1, solver, max_steps, pieces)
+
+
+def _thrown(curve: MinimalAcceleration, unsolved, solver, max_steps) -> MinimalAcceleration:
+    """`throw=True`: `curve`, raising where `unsolved`; for a concrete curve with the
+    solve's own account (`_unsolved_message`), else optimistix's message."""
+    if not _maybe(unsolved):
+        return curve
+    if isinstance(unsolved, jax.core.Tracer) or _is_jaxopt(solver):
+        return _raise_unsolved(curve, unsolved, solver)
+    return eqx.error_if(curve, unsolved, _unsolved_message(curve, max_steps, solver))
+
+
 def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -> str:
     """What an eager fit that did not converge raises (`throw=True`): what stopped its
     solve, and what to try (`solver`: the fit's, `None` for the default)."""
     keep = "`throw=False` returns the curve as it is, with `curve.result` and `curve.stats`."
+    if "knots_solved" in curve.stats and not bool(curve.stats["knots_solved"]):
+        steps = int(curve.stats["num_knot_steps"])
+        return (
+            f"{optx.RESULTS[curve.result]} The BFGS solve for the knots (`pieces`) stopped "
+            f"after {steps} steps without converging; {keep}"
+        )
     if bool(curve.result == optx.RESULTS.nonlinear_max_steps_reached):
         if solver is None or (isinstance(solver, BlockNewton) and solver.careful):
             remedy = "a larger `max_steps` may converge"

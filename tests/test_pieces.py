@@ -1,0 +1,196 @@
+"""The fit in pieces (`pieces=m`): free knots between the keys, one chart per piece."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from scipy.spatial.transform import Rotation
+
+import quatjax as qj
+from quatjax import splines as qs
+from quatjax.splines import _minimal as m
+
+from .test_riemannian_cubic import _start, riemannian_cubic
+from .test_splines import walk
+
+
+def _optimum(times, keys, curve, ends=None):
+    """The least `J` of the Riemannian cubics through `keys` (unflipped) that shooting,
+    from the keys alone and in 8 pieces, finds from `curve`'s rates."""
+    found = []
+    for pieces in (1, 8):
+        _, left, j = riemannian_cubic(times, keys, _start(curve, times, pieces), ends)
+        if left < 1e-12:
+            found.append(j)
+    assert found, "shooting found no cubic"
+    return min(found)
+
+
+def _clamped(times, keys, seed):
+    v = np.random.default_rng(seed + 100).normal(size=(2, 3))
+    ends = Rotation.from_quat(keys[[0, -1]], scalar_first=True).inv().apply(v)
+    return dict(start_velocity=v[0], end_velocity=v[1]), ends
+
+
+# (step in degrees, clamped ends). The long-interval walk (seed 3: 1.57 s beside
+# 0.40-0.78 s), where one chart per interval stops 2.9e-5 above the optimum at 135
+# degrees (clamped 1.5e-5) and 30-93% above it from 150 degrees
+# (`test_riemannian_cubic.py`), the optimum turning once around S^3 on the long
+# interval. With 4 pieces `J` was within 1.3e-10 of the optimum at 135-175 degrees,
+# natural and clamped, below it by up to that much: the oracle's own error (its `J`
+# moves 1.2e-10 at half the Runge-Kutta step, in 8 pieces).
+SPINS = [(135, False), (150, False), (175, True)]
+
+
+@pytest.mark.parametrize(("step", "clamped"), SPINS)
+def test_pieces_reach_the_optimum_that_spins_around(step, clamped):
+    times, keys = walk(6, step, seed=3)
+    kwargs, ends = _clamped(times, keys, 3) if clamped else ({}, None)
+    plain = qs.fit_minimal_acceleration(times, keys, **kwargs)
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=4, **kwargs)
+    j_true = _optimum(times, plain.keys, curve, ends)
+    excess = (float(qs.energy(curve, order=32)) - j_true) / j_true
+    assert abs(excess) < 1e-9, excess  # the 1e-6 goal, and the oracle's accuracy
+    # the keys' rows are the keys, the curve C2 at keys and knots alike
+    t, k = curve.times[::4], curve.keys[::4]
+    np.testing.assert_array_equal(t, times)
+    np.testing.assert_allclose(qj.distance(k, keys), 0.0, atol=1e-12)
+    np.testing.assert_allclose(qj.distance(curve(times), keys), 0.0, atol=1e-12)
+    knots = np.asarray(curve.times[1:-1])
+    amax = np.abs(np.asarray(curve.angular_acceleration(np.linspace(0, times[-1], 2001)))).max()
+    for f in (curve.angular_velocity, curve.angular_acceleration):
+        jump = np.abs(np.asarray(f(knots + 1e-9)) - np.asarray(f(knots - 1e-9))).max()
+        assert jump < 1e-6 * amax, (f.__name__, jump, amax)
+    if clamped:
+        np.testing.assert_allclose(
+            curve.angular_velocity(times[[0, -1]]), np.stack(list(kwargs.values())), atol=1e-10
+        )
+    else:
+        np.testing.assert_allclose(
+            curve.angular_acceleration(times[[0, -1]]), 0.0, atol=1e-8 * amax
+        )
+
+
+def test_one_piece_is_the_plain_fit():
+    times, keys = walk(6, 90, seed=0)
+    plain = qs.fit_minimal_acceleration(times, keys)
+    one = qs.fit_minimal_acceleration(times, keys, pieces=1)
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(one), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_pieces_agree_with_one_chart_where_it_is_accurate():
+    """On an ordinary walk both are within ~1e-10 of the optimum: the same curve."""
+    times, keys = walk(6, 60, seed=0)
+    plain = qs.fit_minimal_acceleration(times, keys)
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=4)
+    assert int(curve.stats["num_knot_steps"]) > 0 and bool(curve.stats["knots_solved"])
+    j_plain, j = float(qs.energy(plain, order=32)), float(qs.energy(curve, order=32))
+    assert abs(j - j_plain) < 1e-9 * j_plain, (j, j_plain)
+    t = np.linspace(times[0], times[-1], 501)
+    np.testing.assert_allclose(qj.distance(curve(t), plain(t)), 0.0, atol=1e-6)
+
+
+def test_pieces_in_float32():
+    """In float32 the fit in pieces reaches the float64 fit's `J` to its tolerance."""
+    times, keys = walk(6, 150, seed=3)
+    c64 = qs.fit_minimal_acceleration(times, keys, pieces=4)
+    t32, k32 = times.astype(np.float32), keys.astype(np.float32)
+    c32 = qs.fit_minimal_acceleration(t32, k32, pieces=4)
+    assert c32.coefficients.dtype == jnp.float32
+    j64, j32 = float(qs.energy(c64)), float(qs.energy(c32))
+    assert abs(j32 - j64) < 1e-4 * j64, (j32, j64)
+    np.testing.assert_allclose(qj.distance(c32(t32), k32), 0.0, atol=1e-5)
+
+
+# The tests below share one shape (3 keys, 2 pieces), so that the eager fit compiles
+# once for them: a fit in pieces compiles in ~25-45 s, a gradient through it ~2.5 min.
+TIMES, KEYS = walk(3, 120, seed=1)
+
+
+@pytest.mark.parametrize("pieces", [0, -1, True, 2.0, "4", None])
+def test_bad_pieces(pieces):
+    with pytest.raises(ValueError, match="`pieces` must be a positive integer"):
+        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=pieces)
+
+
+def test_pieces_check_their_inputs_and_report_their_solve():
+    bad = KEYS.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(Exception, match="must be finite"):
+        qs.fit_minimal_acceleration(TIMES, bad, pieces=2)
+    with pytest.raises(Exception, match="strictly increasing"):
+        qs.fit_minimal_acceleration(TIMES[::-1], KEYS, pieces=2)
+    with pytest.raises(ValueError, match="same length"):
+        qs.fit_minimal_acceleration(TIMES[:2], KEYS, pieces=2)
+    with pytest.raises(Exception, match="`end_velocity` must be finite"):
+        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, end_velocity=np.array([np.inf, 0, 0]))
+    # a solve that did not converge: reported, and raised where `throw=True`
+    curve = qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0, throw=False)
+    assert curve.result != optx.RESULTS.successful
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=0`"):
+        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0)
+    # the knots' own solve not converged: its own account
+    stats = dict(curve.stats, knots_solved=jnp.array(False), num_knot_steps=jnp.array(1024))
+    failed = eqx.tree_at(
+        lambda c: (c.result, c.stats), curve, (optx.RESULTS.nonlinear_max_steps_reached, stats)
+    )
+    message = m._unsolved_message(failed, 256)
+    assert "The BFGS solve for the knots (`pieces`) stopped after 1024 steps" in message
+
+
+def _sampled(r, times):
+    """A scalar of the fit in pieces through `KEYS Exp(r)` at `times`: its `J` and a
+    weighted sum of samples."""
+    keys = qj.multiply(jnp.asarray(KEYS), qj.from_rotvec(r))
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=2)
+    t = jnp.linspace(TIMES[0], TIMES[-1], 7)[1:-1]
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=(5, 4)))
+    return qs.energy(curve) + jnp.sum(curve(t) * weights)
+
+
+def test_pieces_under_jit_and_vmap_equal_the_eager_fits():
+    rng = np.random.default_rng(5)
+    r = 0.3 * rng.normal(size=(2, 3, 3))
+    keys = np.asarray(qj.multiply(KEYS, qj.from_rotvec(r)))
+    eager = [qs.fit_minimal_acceleration(TIMES, k, pieces=2) for k in keys]
+    fit = lambda k: qs.fit_minimal_acceleration(TIMES, k, pieces=2)  # noqa: E731
+    jitted = eqx.filter_jit(fit)(keys[0])
+    batched = eqx.filter_vmap(fit)(keys)
+    # The knots' BFGS stops within its tolerance (1e-8), and another program's rounding
+    # (a caller's jit without the fit's compiler options, XLA's batched kernels) sends it
+    # along another path to there: coefficients 4e-11 (jitted) and 4.7e-9 (batched) from
+    # the eager fits' measured, as the plain fit's unknowns are within ~1e-8 of the limit.
+    close = dict(rtol=0.0, atol=5e-8)
+    np.testing.assert_allclose(jitted.coefficients, eager[0].coefficients, **close)
+    for i, c in enumerate(eager):
+        np.testing.assert_allclose(batched.coefficients[i], c.coefficients, **close)
+        np.testing.assert_allclose(batched.keys[i], c.keys, **close)
+        np.testing.assert_array_equal(batched.keys[i][::2], c.keys[::2])  # the keys
+
+
+def test_pieces_gradients_agree_with_central_differences():
+    """Keys and times: reverse mode, forward mode and central differences (the
+    implicit derivative of the knots' optimum, optimistix's `ImplicitAdjoint`)."""
+    rng = np.random.default_rng(2)
+    d, dt = jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(0.1 * rng.normal(size=3))
+    r0, t0 = jnp.zeros((3, 3)), jnp.asarray(TIMES)
+
+    @jax.jit
+    def both(r, t):  # forward and reverse mode from one linearisation: one compile
+        _, linear = jax.linearize(_sampled, r, t)
+        return linear(d, dt), jax.linear_transpose(linear, r, t)(jnp.ones((), r.dtype))
+
+    forward, grad = both(r0, t0)
+    reverse = float(jnp.sum(grad[0] * d) + jnp.sum(grad[1] * dt))
+    value = jax.jit(_sampled)
+    eps = 1e-4
+    central = float(value(eps * d, t0 + eps * dt) - value(-eps * d, t0 - eps * dt)) / (2 * eps)
+    scale = abs(central)
+    # reverse and forward mode differ by rounding; central differences by their
+    # truncation and the solves' tolerances (on 2 keys: 9e-10 of the derivative at this
+    # step, 9e-8 at 1e-3)
+    assert abs(reverse - float(forward)) < 1e-10 * scale, (reverse, forward)
+    assert abs(reverse - central) < 1e-7 * scale, (reverse, central)
