@@ -160,7 +160,8 @@ def _start(curve, times, pieces=1):
 # the fit is 2.9e-5 above its optimum there (clamped: 1.5e-5), above the 1e-5 asked of
 # it (a fourth bubble gave 2.8e-6, at twice the time of a batch's chunk); from 150
 # degrees it is 30-93% above a Riemannian cubic that shooting in 8-16 pieces finds (the
-# README's Status), which no bound here covers.
+# README's Status), which no bound here covers; the fit in 4 pieces reaches it
+# (`test_pieces.py`).
 CASES = [
     (6, 60, 0, False, 1.5e-10),
     (6, 150, 0, False, 4e-7),
