@@ -407,6 +407,53 @@ def bench_gradient(sizes=(8, 100), repeat: int = 15):
     return rows
 
 
+# Intervals of the long-interval walks (`bench_pieces`): one long interval beside short
+# ones, as the walk in `tests/test_pieces.py` has.
+LONG_INTERVAL = (0.75, 0.40, 1.57, 0.76, 0.78)
+
+
+def bench_pieces(rounds: int = 5):
+    """One chart per interval (the default) against `pieces=4` (free knots) on 6 keys:
+    `J` of each, and the times of both in alternating rounds (medians)."""
+    rows = []
+    cases = [(60, False), (150, False), (175, False), (150, True), (175, True)]
+    for step, long_interval in cases:
+        times, keys = walk(6, step, seed=step)
+        if long_interval:
+            times = np.concatenate([[0.0], np.cumsum(LONG_INTERVAL)])
+        t, k = jnp.asarray(times), jnp.asarray(keys)
+        start = time.perf_counter()  # the first case's: trace, compile and run
+        jax.block_until_ready(qs.fit_minimal_acceleration(t, k, pieces=4).coefficients)
+        first = time.perf_counter() - start
+        fits = {
+            "one": lambda t=t, k=k: qs.fit_minimal_acceleration(t, k),
+            "four": lambda t=t, k=k: qs.fit_minimal_acceleration(t, k, pieces=4),
+        }
+        timed = {name: [] for name in fits}
+        for _ in range(rounds):
+            for name, fn in fits.items():
+                jax.block_until_ready(fn().coefficients)
+                start = time.perf_counter()
+                jax.block_until_ready(fn().coefficients)
+                timed[name].append(time.perf_counter() - start)
+        one, four = fits["one"](), fits["four"]()
+        j1, j4 = float(qs.energy(one, order=32)), float(qs.energy(four, order=32))
+        rows.append(
+            {
+                "step_deg": step,
+                "long_interval": long_interval,
+                "J_one": j1,
+                "J_four": j4,
+                "excess": (j1 - j4) / j4,
+                "one_ms": 1e3 * statistics.median(timed["one"]),
+                "four_ms": 1e3 * statistics.median(timed["four"]),
+                "knot_steps": int(four.stats["num_knot_steps"]),
+                **({} if rows else {"first_call_s": first}),
+            }
+        )
+    return rows
+
+
 def bench_energy():
     rows = []
     for step in (10, 30, 60, 90, 150, 175):
@@ -601,6 +648,27 @@ def markdown(results) -> str:
             )
             + ".\n"
         )
+    pc = results.get("pieces")
+    if pc:
+        out.append(
+            "One chart per interval (the default) against `pieces=4` (free knots), 6 keys "
+            "at uneven times (long interval: intervals "
+            + ", ".join(f"{h:g}" for h in LONG_INTERVAL)
+            + f" s), natural ends; times: medians of alternating rounds; the first call of "
+            f"`pieces=4` (trace, compile, run) {pc[0]['first_call_s']:.0f} s:\n"
+        )
+        out.append(
+            "| step | times | J, one chart | J, 4 pieces | one chart above by | one chart (ms) "
+            "| 4 pieces (ms) | knots' BFGS steps |\n"
+            "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"
+        )
+        for r in pc:
+            out.append(
+                f"| {r['step_deg']} deg | {'long interval' if r['long_interval'] else 'uneven'} | "
+                f"{r['J_one']:.6f} | {r['J_four']:.6f} | {r['excess']:.1e} | "
+                f"{r['one_ms']:.1f} | {r['four_ms']:.0f} | {r['knot_steps']} |"
+            )
+        out.append("")
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")
     names = ["squad", "Catmull-Rom", "SciPy RotationSpline", "minimal acceleration"]
     out.append("| step | " + " | ".join(names) + " |\n| ---: |" + " ---: |" * len(names))
@@ -625,7 +693,7 @@ def markdown(results) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="skip 10^4 keys, batch of 100")
-    parts = ["sampling", "fit", "batch", "process", "gradient", "energy", "mocap"]
+    parts = ["sampling", "fit", "batch", "process", "gradient", "pieces", "energy", "mocap"]
     parser.add_argument(
         "--only",
         choices=parts,
@@ -640,6 +708,7 @@ def main() -> None:
         "batch": lambda: bench_batch(100 if args.quick else 1000, 20),
         "process": bench_process,
         "gradient": bench_gradient,
+        "pieces": bench_pieces,
         "energy": bench_energy,
         "mocap": bench_mocap,
     }
