@@ -1267,7 +1267,9 @@ class MinimalAcceleration(AbstractCurve):
     vector, power basis, `r(0) = -delta_i / 2`, `r(1) = delta_i / 2`); `velocities`,
     `accelerations` `(n, 3)`: body angular velocity and acceleration at the keys;
     `result`: an `optimistix.RESULTS`; `stats`: the solver's statistics (e.g.
-    `num_steps`).
+    `num_steps`). A fit with `pieces=m > 1` holds its knots as keys: `times`, `keys` and
+    the rest have a row per key and knot (every `m`-th a key), and `stats` adds
+    `num_knot_steps` and `knots_solved`.
     """
 
     times: Float[Array, " n"]
@@ -1467,8 +1469,8 @@ def fit_minimal_acceleration(
       (a long interval beside short ones at large steps), where one chart per
       interval stops far above the optimum (README: Status). The curve's `times` and
       `keys` then hold the knots too (every `m`-th row a key) and `stats` the knots'
-      BFGS steps (`num_knot_steps`); the fit takes ~10-100 times as long, and a
-      gradient through it compiles far more slowly.
+      BFGS steps (`num_knot_steps`); the fit takes ~20-100 times as long, and a
+      gradient through it compiles far more slowly (~2.5 minutes).
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;

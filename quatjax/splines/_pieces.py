@@ -58,8 +58,9 @@ def _knots(keys: Array, bases: Array, e: Array) -> Array:
 
 
 # The most steps of the BFGS solve over the knots. Measured with 4 pieces (float64):
-# 19-23 on walks of 6 and 12 keys at 60 degrees, 47-97 at 150-175 degrees, 77-100 on
-# the long-interval walk at 135-175 degrees, where the optimum spins around.
+# 11-23 on walks of 6 and 12 keys at 60 degrees, 32-97 at 150-175 degrees, 58-100 on
+# long-interval walks at 135-175 degrees (`benchmarks/splines.py --only pieces` and the
+# oracle's walks).
 KNOT_STEPS = 1024
 
 
@@ -85,11 +86,11 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     bases = jax.lax.stop_gradient(plain(inner))  # (n-1, m-1, 4)
     mask = masks[1]
 
-    # The knots' unknowns scaled to their pieces' lengths `h`: moving one knot by `e`
-    # raises `J` by ~ 25 |e|^2 / h^3 (measured: the Hessian's diagonal times `h^3` was
-    # 18-32 on walks at 90 and 150 degrees), so `e = h^1.5 y / 5` makes it ~ the
-    # identity, BFGS's first guess (its condition number at the optimum 4.3 and 139
-    # against 42 and 2300 in `e`).
+    # The knots' unknowns scaled to their pieces' lengths `h`: the Hessian of `J*` in
+    # one knot's `e` is ~25 / h^3 (measured: its diagonal times `h^3` was 18-32 on walks
+    # at 90 and 150 degrees), so `e = h^1.5 y / 5` makes it ~ the identity, BFGS's
+    # first guess (its condition number at the optimum 4.3 and 139 against 42 and 2300
+    # in `e`; BFGS took 12 and 102 steps against 118 and 513).
     h = jax.lax.stop_gradient(jnp.diff(times) / pieces)
     scale = (h**1.5 / 5.0)[:, None, None]
 
@@ -102,9 +103,9 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
         return _segment_energy(curve_at(y, args), QUAD_ORDER)
 
     args = (times, keys, v0, v1, bases)
-    e0 = jnp.zeros(bases.shape[:-1] + (3,), keys.dtype)
+    y0 = jnp.zeros(bases.shape[:-1] + (3,), keys.dtype)
     knot_solver = _knot_solver(keys.dtype)
-    sol = optx.minimise(objective, knot_solver, e0, args, max_steps=KNOT_STEPS, throw=False)
+    sol = optx.minimise(objective, knot_solver, y0, args, max_steps=KNOT_STEPS, throw=False)
     curve = curve_at(sol.value, args)
     failed = sol.result != optx.RESULTS.successful
     result = optx.RESULTS.where(failed, sol.result, curve.result)
