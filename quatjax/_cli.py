@@ -118,8 +118,11 @@ def _use_cache(folder: str) -> None:
     jax.config.update("jax_compilation_cache_max_size", 512 * 2**20)
 
 
-def _fit_all(times, keys, method: str, progress: bool):
-    """Curves for every row of `keys` `(joints, n, 4)`: batches of equal-length fits, vmapped."""
+def _fit_all(times, keys, method: str, progress: bool, pieces: int = 1):
+    """Curves for every row of `keys` `(joints, n, 4)`: batches of equal-length fits, vmapped
+    (`pieces`: the minimal-acceleration fit's, `fit_minimal_acceleration(pieces=...)`)."""
+    import functools
+
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -127,7 +130,7 @@ def _fit_all(times, keys, method: str, progress: bool):
     from . import splines as qs
 
     build = {
-        "minimal": qs.fit_minimal_acceleration,
+        "minimal": functools.partial(qs.fit_minimal_acceleration, pieces=pieces),
         "squad": qs.squad,
         "catmull-rom": qs.catmull_rom,
         "slerp": qs.piecewise_slerp,
@@ -244,6 +247,10 @@ def fit_command(args: argparse.Namespace) -> int:
     source = args.keyframes or example_path("example.csv")
     if args.rate is not None and not (np.isfinite(args.rate) and args.rate > 0):
         return _fail(f"--rate must be a positive number of samples per second, got {args.rate}")
+    if args.pieces < 1:
+        return _fail(f"--pieces must be a positive integer, got {args.pieces}")
+    if args.pieces > 1 and args.method != "minimal":
+        return _fail(f"--pieces applies to --method minimal, not {args.method}")
     try:
         times, keys, names = read_keyframes(source, args.joint)
     except KeyframeError as err:
@@ -274,7 +281,7 @@ def fit_command(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     t0 = time.perf_counter()
-    curves = _fit_all(times, keys, args.method, not args.quiet)
+    curves = _fit_all(times, keys, args.method, not args.quiet, args.pieces)
     rate = args.rate if args.rate is not None else (100.0 if len(times) < 100 else None)
     if rate is None:  # dense key sets (motion capture): sample at the key rate
         rate = (len(times) - 1) / (times[-1] - times[0])
@@ -292,7 +299,8 @@ def fit_command(args: argparse.Namespace) -> int:
         speed = np.linalg.norm(w, axis=-1).max(axis=-1)
         print(f"{os.path.basename(source)}: {len(names)} curve(s), {len(times)} keys each, "
               f"{float(times[-1] - times[0]):.3g} s")  # fmt: skip
-        print(f"method: {args.method}")
+        pieces = f", {args.pieces} pieces per interval" if args.pieces > 1 else ""
+        print(f"method: {args.method}{pieces}")
         if len(names) == 1:
             print(f"energy J = {float(energy[0]):.6g} rad^2/s^3")
             print(f"max angular speed = {float(speed[0]):.4g} rad/s")
@@ -335,6 +343,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="HZ",
         help="samples per second (default 100, or the key rate for 100 keys or more)",
+    )
+    fit.add_argument(
+        "--pieces",
+        type=int,
+        default=1,
+        metavar="M",
+        help="minimal only: M pieces per key interval at free knots, for keys the curve "
+        "spins around between (4 reaches the optimum there; ~20-100x the time; default 1)",
     )
     fit.add_argument("--out", metavar="FILE", help="samples CSV (default: <input>_fit.csv)")
     fit.add_argument("--plot", metavar="FILE", help="PNG plot (default: <input>_fit.png)")

@@ -149,6 +149,9 @@ def test_other_errors_exit_2(tmp_path, monkeypatch, capsys):
         (["fit", "--rate", "-5"], "--rate must be a positive"),
         (["fit", "--out", "no/such/folder/x.csv"], "does not exist"),
         (["fit", "--method", "cubic"], "invalid choice"),
+        (["fit", "--pieces", "0"], "--pieces must be a positive integer, got 0"),
+        (["fit", "--pieces", "2.5"], "invalid int value"),
+        (["fit", "--method", "squad", "--pieces", "4"], "--pieces applies to --method minimal"),
     ]
     for args, message in cases:
         code, _, err = run_here(args, tmp_path, monkeypatch, capsys)
@@ -159,3 +162,29 @@ def test_other_errors_exit_2(tmp_path, monkeypatch, capsys):
     assert p.returncode == 2, p.stderr
     assert "missing.csv: no such file" in p.stderr, p.stderr
     assert os.listdir(tmp_path) == []
+
+
+def test_pieces(tmp_path, monkeypatch, capsys):
+    """`--pieces 4`: the fit with free knots, its energy the library's, through the keys."""
+    from quatjax import splines as qs
+
+    axes = np.random.default_rng(3).normal(size=(3, 3))
+    steps = R.from_rotvec(np.radians(150) * axes / np.linalg.norm(axes, axis=-1, keepdims=True))
+    rots = [R.identity()]
+    for step in steps:  # 150-degree steps
+        rots.append(rots[-1] * step)
+    q = np.roll(R.concatenate(rots).as_quat(), 1, axis=-1)  # w, x, y, z
+    times = np.array([0.0, 0.4, 2.0, 2.4])  # a long interval between short ones
+    rows = [f"{t},{a},{b},{c},{d}" for t, (a, b, c, d) in zip(times, q, strict=True)]
+    lines = ["t,w,x,y,z", *rows]
+    (tmp_path / "k.csv").write_text("\n".join(lines) + "\n")
+    args = ["fit", "k.csv", "--pieces", "4", "--rate", "10", "--no-plot", "--no-cache"]
+    code, out, err = run_here(args, tmp_path, monkeypatch, capsys)
+    assert code == 0, err
+    assert "method: minimal, 4 pieces per interval" in out
+    printed = float(out.split("energy J = ")[1].split()[0])
+    curve = qs.fit_minimal_acceleration(times, q, pieces=4)
+    assert abs(printed - float(qs.energy(curve))) < 1e-5 * printed, (printed, out)
+    _, s = read_samples(tmp_path / "k_fit.csv")
+    rows = np.round(times * 10).astype(int)
+    np.testing.assert_allclose(np.abs(np.sum(s[rows, 1:5] * q, -1)), 1.0, atol=1e-9)
