@@ -106,7 +106,7 @@ def test_pieces_in_float32():
 
 
 # The tests below share one shape (3 keys, 2 pieces), so that the eager fit compiles
-# once for them: a fit in pieces compiles in ~25-45 s, a gradient through it ~2.5 min.
+# once for them: a fit in pieces compiles in ~25-45 s, a gradient through it ~1 min.
 TIMES, KEYS = walk(3, 120, seed=1)
 
 
@@ -141,11 +141,11 @@ def test_pieces_check_their_inputs_and_report_their_solve():
     assert "The BFGS solve for the knots (`pieces`) stopped after 1024 steps" in message
 
 
-def _sampled(r, times):
-    """A scalar of the fit in pieces through `KEYS Exp(r)` at `times`: its `J` and a
-    weighted sum of samples."""
+def _sampled(r, times, velocity=None):
+    """A scalar of the fit in pieces through `KEYS Exp(r)` at `times` (a clamped start
+    where `velocity` is given): its `J` and a weighted sum of samples."""
     keys = qj.multiply(jnp.asarray(KEYS), qj.from_rotvec(r))
-    curve = qs.fit_minimal_acceleration(times, keys, pieces=2)
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=2, start_velocity=velocity)
     t = jnp.linspace(TIMES[0], TIMES[-1], 7)[1:-1]
     weights = jnp.asarray(np.random.default_rng(0).normal(size=(5, 4)))
     return qs.energy(curve) + jnp.sum(curve(t) * weights)
@@ -172,25 +172,32 @@ def test_pieces_under_jit_and_vmap_equal_the_eager_fits():
 
 
 def test_pieces_gradients_agree_with_central_differences():
-    """Keys and times: reverse mode, forward mode and central differences (the
-    implicit derivative of the knots' optimum, optimistix's `ImplicitAdjoint`)."""
+    """Keys, times and a clamped start's velocity: reverse mode, forward mode and central
+    differences (the implicit derivative of the knots' optimum, `_implicit_knots`)."""
     rng = np.random.default_rng(2)
-    d, dt = jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(0.1 * rng.normal(size=3))
-    r0, t0 = jnp.zeros((3, 3)), jnp.asarray(TIMES)
+    tangent = (
+        jnp.asarray(rng.normal(size=(3, 3))),
+        jnp.asarray(0.1 * rng.normal(size=3)),
+        jnp.asarray(rng.normal(size=3)),
+    )
+    point = (jnp.zeros((3, 3)), jnp.asarray(TIMES), jnp.asarray([0.5, -1.0, 2.0]))
 
     @jax.jit
-    def both(r, t):  # forward and reverse mode from one linearisation: one compile
-        _, linear = jax.linearize(_sampled, r, t)
-        return linear(d, dt), jax.linear_transpose(linear, r, t)(jnp.ones((), r.dtype))
+    def both(*p):  # forward and reverse mode from one linearisation: one compile
+        _, linear = jax.linearize(_sampled, *p)
+        return linear(*tangent), jax.linear_transpose(linear, *p)(jnp.ones((), p[0].dtype))
 
-    forward, grad = both(r0, t0)
-    reverse = float(jnp.sum(grad[0] * d) + jnp.sum(grad[1] * dt))
+    forward, grad = both(*point)
+    reverse = float(sum(jnp.sum(g * d) for g, d in zip(grad, tangent, strict=True)))
     value = jax.jit(_sampled)
-    eps = 1e-4
-    central = float(value(eps * d, t0 + eps * dt) - value(-eps * d, t0 - eps * dt)) / (2 * eps)
+    eps = 3e-4
+    plus, minus = ([p + s * eps * d for p, d in zip(point, tangent, strict=True)] for s in (1, -1))
+    central = float(value(*plus) - value(*minus)) / (2 * eps)
     scale = abs(central)
-    # reverse and forward mode differ by rounding; central differences by their
-    # truncation and the solves' tolerances (on 2 keys: 9e-10 of the derivative at this
-    # step, 9e-8 at 1e-3)
+    # Reverse and forward mode differ by rounding. Central differences scatter around
+    # them by the knots' solve's tolerance (BFGS to 1e-8 in the scaled knots), which
+    # moves the samples by ~1e-9: measured, along the keys, times and velocity apart, at
+    # steps 1e-3, 3e-4, 1e-4 and 3e-5, 0.3-3.2e-6 (keys), 0.007-9.6e-6 (times) and
+    # 0.003-3.1e-6 (velocity) of the derivative, the most at the smallest step.
     assert abs(reverse - float(forward)) < 1e-10 * scale, (reverse, forward)
-    assert abs(reverse - central) < 1e-7 * scale, (reverse, central)
+    assert abs(reverse - central) < 2e-6 * scale, (reverse, central)

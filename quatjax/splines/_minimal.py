@@ -1183,8 +1183,14 @@ def _key_hessian(hess: Array, weight: Array, mask: Array) -> tuple[Array, Array,
     diag = jnp.zeros((n, b, b), dtype).at[:-1].add(hll).at[1:].add(hrr)
     upper = jnp.zeros((n, b, b), dtype).at[:-1].set(hlr)
     lower = jnp.zeros((n, b, b), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    return _pinned(diag, lower, upper, weight, mask)
+
+
+def _pinned(diag, lower, upper, weight, mask) -> tuple[Array, Array, Array]:
+    """Block-tridiagonal `(diag, lower, upper)` `(n, b, b)` as `W H W + diag(mask)`, `W =
+    diag(weight)` (`(n, b)`, zero at the pinned unknowns: decoupled, unit curvature)."""
     w = weight[:, :, None]
-    diag = diag * w * weight[:, None, :] + jax.vmap(jnp.diag)(mask.astype(dtype))
+    diag = diag * w * weight[:, None, :] + jax.vmap(jnp.diag)(mask.astype(diag.dtype))
     upper = upper * w * jnp.roll(weight, -1, axis=0)[:, None, :]
     lower = lower * w * jnp.roll(weight, 1, axis=0)[:, None, :]
     return diag, lower, upper
@@ -1470,7 +1476,7 @@ def fit_minimal_acceleration(
       interval stops far above the optimum (README: Status). The curve's `times` and
       `keys` then hold the knots too (every `m`-th row a key) and `stats` the knots'
       BFGS steps (`num_knot_steps`); the fit takes ~20-100 times as long, and a
-      gradient through it compiles far more slowly (~2.5 minutes).
+      gradient through it compiles in ~1 minute.
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;
@@ -2033,15 +2039,23 @@ def _(axis_size, in_batched, tree):
 @eqx.filter_jit
 def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceleration:
     """The fit of checked inputs; its result reported, never raised."""
-    keys = unflip(keys)
-    dtype = keys.dtype
-    n = keys.shape[0]
-    # world -> body frame at the end keys: omega_body = R^T omega_world; used only
-    # where `mask` pins omega (a clamped end).
-    fixed = jnp.zeros((n, BLOCK), dtype)
+    return _solution(times, keys, mask, v0, v1, solver, max_steps)[0]
+
+
+def _fixed_unknowns(keys: Array, mask: Array, v0: Array, v1: Array) -> Array:
+    """The pinned unknowns' values `(n, BLOCK)` (zero where free): world -> body frame at
+    the end keys, `omega_body = R^T omega_world`, used only where `mask` pins omega (a
+    clamped end)."""
+    fixed = jnp.zeros(mask.shape, keys.dtype)
     fixed = fixed.at[0, 0:3].set(to_matrix(keys[0]).T @ v0)
     fixed = fixed.at[-1, 0:3].set(to_matrix(keys[-1]).T @ v1)
-    fixed = jnp.where(mask, fixed, 0.0)
+    return jnp.where(mask, fixed, 0.0)
+
+
+def _solution(times, keys, mask, v0, v1, solver, max_steps: int):
+    """`_solved`'s curve and the unknowns `x` `(n, BLOCK)` it was built from."""
+    keys = unflip(keys)
+    fixed = _fixed_unknowns(keys, mask, v0, v1)
     problem = _Problem(times, keys, mask, fixed)
 
     y0 = problem.effective(_warm_start(problem))
@@ -2052,7 +2066,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
     x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps)
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
-    return MinimalAcceleration(
+    curve = MinimalAcceleration(
         times,
         keys,
         _mul(keys[:-1], _exp_rv(0.5 * problem.deltas)),
@@ -2062,6 +2076,7 @@ def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceler
         result,
         stats,
     )
+    return curve, x
 
 
 def _warm_start(problem: _Problem) -> Array:

@@ -23,23 +23,38 @@ centre, where `Exp` folds the sphere `|r| = 2 pi` onto one point, and one polyno
 per segment cannot follow it (the plain fit stops far above the optimum there). In
 `m` pieces each chart covers `1/m` of the turn.
 
-Derivatives with respect to the keys, times and end velocities: `optimistix`'s
-implicit adjoint on the optimality of `e` (`grad_e J* = 0`), which differentiates
-the fit's implicit derivative once more, so a gradient through a fit in pieces
-compiles much more slowly than one through the plain fit.
+Derivatives with respect to the keys, times and end velocities: the implicit function
+theorem in the keys' and knots' unknowns together (`_implicit_knots`), whose Hessian is
+block tridiagonal in the nodes like the fit's; a gradient through a fit in pieces
+compiles in ~1 minute (the BFGS solve of fits, with their gradients, is in its primal).
 """
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array
 
-from .._algebra import _mul
+from .._algebra import _conj, _mul
 from .._expmap import _exp_pure
-from ._minimal import QUAD_ORDER, _segment_energy, _solved
+from ._banded import block_thomas
+from ._classic import _rel_log
+from ._curve import unflip
+from ._minimal import (
+    BLOCK,
+    QUAD_ORDER,
+    _fixed_unknowns,
+    _one_segment,
+    _pinned,
+    _segment_energy,
+    _solution,
+    _solved,
+)
 
 
 def _knot_times(times: Array, pieces: int) -> Array:
@@ -49,12 +64,16 @@ def _knot_times(times: Array, pieces: int) -> Array:
     return jnp.concatenate([inner.reshape(-1), times[-1:]])
 
 
+def _node_rotations(keys: Array, inner: Array) -> Array:
+    """Keys and knots in time order, `(m (n-1) + 1, 4)`."""
+    rows = jnp.concatenate([keys[:-1, None], inner], axis=1).reshape(-1, 4)
+    return jnp.concatenate([rows, keys[-1:]])
+
+
 def _knots(keys: Array, bases: Array, e: Array) -> Array:
     """The keys with the knots `b_ij Exp(e_ij)` between them, `(m (n-1) + 1, 4)`;
     `bases`, `e`: `(n-1, m-1, 4)` and `(n-1, m-1, 3)`."""
-    inner = _mul(bases, _exp_pure(0.5 * e))
-    rows = jnp.concatenate([keys[:-1, None], inner], axis=1).reshape(-1, 4)
-    return jnp.concatenate([rows, keys[-1:]])
+    return _node_rotations(keys, _mul(bases, _exp_pure(0.5 * e)))
 
 
 # The most steps of the BFGS solve over the knots. Measured with 4 pieces (float64):
@@ -71,6 +90,93 @@ def _knot_solver(dtype) -> optx.BFGS:
     comparison, and `J` by 5e-15, in up to 5.7x the steps.)"""
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
     return optx.BFGS(rtol=tol, atol=tol)
+
+
+# The knots' derivative. Each node (key or knot) has `NODE` unknowns in its joint
+# system: the fit's `BLOCK` unknowns `x`, then the rotation vector `e` of a change of its
+# rotation, `n Exp(e)`. A segment's energy is a function of `A` inputs: its left node's
+# `x`, its right node's `omega` and `alpha`, the two nodes' `e`, and its length `h`.
+NODE = BLOCK + 3
+A = BLOCK + 6 + 6 + 1
+_LEFT = np.r_[0:BLOCK, BLOCK + 6 : BLOCK + 9]  # the left node's, in its order
+_RIGHT = np.r_[BLOCK : BLOCK + 6, BLOCK + 9 : BLOCK + 12]  # the right node's
+_AT_RIGHT = np.r_[0:6, BLOCK:NODE]  # where those go in the right node's unknowns
+
+
+def _segment_energy_at(a: Array, left: Array, right: Array) -> Array:
+    """One segment's energy at its inputs `a` `(A,)`, its nodes' rotations `left`,
+    `right` turned by `Exp(e)`: `_one_segment`'s squares summed."""
+    e_left, e_right = a[BLOCK + 6 : BLOCK + 9], a[BLOCK + 9 : BLOCK + 12]
+    turned = _mul(left, _exp_pure(0.5 * e_left)), _mul(right, _exp_pure(0.5 * e_right))
+    delta = 2.0 * _rel_log(*turned)
+    z = jnp.concatenate([a[: BLOCK + 6], delta, a[-1:]])
+    return jnp.sum(_one_segment(z) ** 2)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _implicit_knots(pieces, inner, x, times, keys, v0, v1, mask):
+    """The identity on the knots `inner` `(n-1, m-1, 4)` of the fit in pieces, carrying
+    their derivative w.r.t. `times`, `keys` (unit, unflipped) and the end velocities.
+
+    At the optimum in the keys' and knots' unknowns `x` (the fit's, `(N, BLOCK)` for
+    `N = m (n-1) + 1` nodes) and the knots' rotations, the gradient of `J` in both is
+    zero; so `d(x, e) = -H^-1 (dg/dtheta) dtheta`, `H` the Hessian of `J` in `(x, e)`
+    (block tridiagonal in the nodes, blocks of `NODE`), assembled from each segment's
+    `jax.hessian` in its `A` inputs, with the keys' `e` and the fit's pinned `x` pinned.
+    Its Schur complement on the knots is the Hessian of the reduced energy `J*(e)`, so
+    this is the derivative optimistix's `ImplicitAdjoint` gives on the knots' BFGS
+    solve, without differentiating the fit's implicit derivative once more.
+    """
+    return inner
+
+
+@_implicit_knots.defjvp
+def _implicit_knots_jvp(pieces, primals, tangents):
+    inner, x, times, keys, v0, v1, mask = primals
+    _, _, dtimes, dkeys, dv0, dv1, _ = tangents
+    dtype = x.dtype
+    nodes = unflip(_node_rotations(keys, inner))  # as the fit through them takes them
+    count = nodes.shape[0]
+    is_key = (np.arange(count) % pieces) == 0
+    pinned = jnp.concatenate([mask, jnp.broadcast_to(is_key[:, None], (count, 3))], axis=1)
+    free = (~pinned).astype(dtype)
+
+    h = jnp.diff(_knot_times(times, pieces))
+    dh = jnp.diff(_knot_times(dtimes, pieces))
+    turns = jnp.zeros((count - 1, 6), dtype)
+    a = jnp.concatenate([x[:-1], x[1:, :6], turns, h[:, None]], axis=1)
+    hess = jax.vmap(jax.hessian(_segment_energy_at))(a, nodes[:-1], nodes[1:])  # (S, A, A)
+
+    # the pinned unknowns' tangents: the clamped ends' `x`, the keys' turns
+    def fixed(k, w0, w1):
+        return _fixed_unknowns(k, mask, w0, w1)
+
+    dfixed = jax.jvp(fixed, (keys, v0, v1), (dkeys, dv0, dv1))[1]
+    dturn = 2.0 * _mul(_conj(keys), dkeys)[:, 1:]  # `dk = k (0, de / 2)`
+    de = jnp.zeros((count, 3), dtype).at[::pieces].set(dturn)
+    du_in = jnp.where(pinned, jnp.concatenate([dfixed, de], axis=1), 0.0)
+
+    parts = [du_in[:-1, :BLOCK], du_in[1:, :6], du_in[:-1, BLOCK:], du_in[1:, BLOCK:]]
+    da = jnp.concatenate([*parts, dh[:, None]], axis=1)
+    dga = jnp.einsum("sij,sj->si", hess, da)
+    dg = jnp.zeros((count, NODE), dtype).at[:-1].add(dga[:, _LEFT])
+    dg = dg.at[1:, _AT_RIGHT].add(dga[:, _RIGHT])
+    dg = free * dg - du_in
+
+    # the joint Hessian's blocks, the pinned unknowns decoupled with unit curvature
+    place = jnp.zeros((A, NODE), dtype).at[_RIGHT, _AT_RIGHT].set(1.0)
+    hll = hess[:, _LEFT][:, :, _LEFT]
+    hlr = hess[:, _LEFT] @ place  # (S, NODE, NODE)
+    hrr = place.T @ hess @ place
+    diag = jnp.zeros((count, NODE, NODE), dtype).at[:-1].add(hll).at[1:].add(hrr)
+    upper = jnp.zeros((count, NODE, NODE), dtype).at[:-1].set(hlr)
+    lower = jnp.zeros((count, NODE, NODE), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    du = -block_thomas(*_pinned(diag, lower, upper, free, pinned), dg)
+
+    # the knots' turns `eps`, as tangents of their rotations: `dn = n (0, eps / 2)`
+    eps = du[:-1, BLOCK:].reshape(inner.shape[0], pieces, 3)[:, 1:]
+    half = jnp.concatenate([jnp.zeros(eps.shape[:-1] + (1,), dtype), 0.5 * eps], axis=-1)
+    return inner, _mul(inner, half)
 
 
 def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
@@ -102,11 +208,23 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     def objective(y, args):
         return _segment_energy(curve_at(y, args), QUAD_ORDER)
 
-    args = (times, keys, v0, v1, bases)
+    # Solved on values only; derivatives come from `_implicit_knots` (the implicit
+    # function theorem in keys' and knots' unknowns together). optimistix's
+    # `ImplicitAdjoint` on this solve, the first design, gave the same derivatives (to
+    # 1e-14) but differentiated the fit's own implicit derivative once more: a
+    # `jax.grad` through the fit of 2 keys in 2 pieces compiled in 146 s against 61 s
+    # (the value alone 26-28 s; `lineax.GMRES` for its solve, matrix-free, 260 s).
+    args = jax.lax.stop_gradient((times, keys, v0, v1, bases))
     y0 = jnp.zeros(bases.shape[:-1] + (3,), keys.dtype)
     knot_solver = _knot_solver(keys.dtype)
     sol = optx.minimise(objective, knot_solver, y0, args, max_steps=KNOT_STEPS, throw=False)
-    curve = curve_at(sol.value, args)
+    inner = _mul(bases, _exp_pure(0.5 * scale * jax.lax.stop_gradient(sol.value)))
+    frozen = jax.lax.stop_gradient((_knot_times(times, pieces), keys, v0, v1))
+    at, k, w0, w1 = frozen
+    x = _solution(at, _node_rotations(k, inner), mask, w0, w1, solver, max_steps)[1]
+    inner = _implicit_knots(pieces, inner, jax.lax.stop_gradient(x), times, keys, v0, v1, mask)
+    knots = _node_rotations(keys, inner)
+    curve = _solved(_knot_times(times, pieces), knots, mask, v0, v1, solver, max_steps)
     failed = sol.result != optx.RESULTS.successful
     result = optx.RESULTS.where(failed, sol.result, curve.result)
     stats = dict(curve.stats, num_knot_steps=sol.stats["num_steps"], knots_solved=~failed)
