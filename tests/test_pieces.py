@@ -151,20 +151,19 @@ def _sampled(r, times, velocity=None):
     return qs.energy(curve) + jnp.sum(curve(t) * weights)
 
 
-def test_pieces_under_jit_and_vmap_equal_the_eager_fits():
+def test_pieces_under_vmap_equal_the_eager_fits():
+    """(Under `jit`: `test_pieces_gradients_agree_with_central_differences`.)"""
     rng = np.random.default_rng(5)
     r = 0.3 * rng.normal(size=(2, 3, 3))
     keys = np.asarray(qj.multiply(KEYS, qj.from_rotvec(r)))
     eager = [qs.fit_minimal_acceleration(TIMES, k, pieces=2) for k in keys]
     fit = lambda k: qs.fit_minimal_acceleration(TIMES, k, pieces=2)  # noqa: E731
-    jitted = eqx.filter_jit(fit)(keys[0])
     batched = eqx.filter_vmap(fit)(keys)
     # The knots' BFGS stops within its tolerance (1e-8), and another program's rounding
     # (a caller's jit without the fit's compiler options, XLA's batched kernels) sends it
     # along another path to there: coefficients 4e-11 (jitted) and 4.7e-9 (batched) from
     # the eager fits' measured, as the plain fit's unknowns are within ~1e-8 of the limit.
     close = dict(rtol=0.0, atol=5e-8)
-    np.testing.assert_allclose(jitted.coefficients, eager[0].coefficients, **close)
     for i, c in enumerate(eager):
         np.testing.assert_allclose(batched.coefficients[i], c.coefficients, **close)
         np.testing.assert_allclose(batched.keys[i], c.keys, **close)
@@ -190,6 +189,10 @@ def test_pieces_gradients_agree_with_central_differences():
     forward, grad = both(*point)
     reverse = float(sum(jnp.sum(g * d) for g, d in zip(grad, tangent, strict=True)))
     value = jax.jit(_sampled)
+    # under `jit` (without the fit's compiler options) as eager, to the knots' tolerance
+    # (the fit's unknowns within ~1e-8: `test_pieces_under_vmap_equal_the_eager_fits`)
+    eager = float(_sampled(*point))
+    assert abs(float(value(*point)) - eager) < 1e-7 * abs(eager), (value(*point), eager)
     eps = 3e-4
     plus, minus = ([p + s * eps * d for p, d in zip(point, tangent, strict=True)] for s in (1, -1))
     central = float(value(*plus) - value(*minus)) / (2 * eps)

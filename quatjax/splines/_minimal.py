@@ -43,7 +43,7 @@ whose one long interval (1.57 s beside 0.40-0.78 s) the optimum spins around on,
 bubbles give 1.8e-7 at 90 degrees, 3.6e-6 at 120 (two: 1.6e-6 and 1.2e-5) and 2.9e-5 at
 135; from 150 degrees, shooting in pieces finds a Riemannian cubic there whose `J` the
 fit's exceeds by 30-93%, and which the solver does not reach: the curve turns once around
-S^3 there, which one chart cannot follow; `pieces=4` (free knots, four charts per
+S^3 there, which one chart does not follow; `pieces=4` (free knots, four charts per
 interval: `_pieces`) reaches it, within 1.3e-10 (docs/fitting.md). The middle chart
 cost 1.02x the time of a vmapped chunk of 53 fits of 20 keys, 0.98x at 1000 keys and
 1.09x at 10^4 keys; the third bubble (blocks of 15 unknowns per key instead of 12, the

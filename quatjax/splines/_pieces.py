@@ -20,7 +20,7 @@ Why: on a long key interval beside short ones, where the curve arrives and leave
 fast, the least-`J` curve may spin on, once around S^3, rather than stop and turn back
 (`docs/fitting.md`): on segment `i` it then passes near the antipode of the chart's
 centre, where `Exp` folds the sphere `|r| = 2 pi` onto one point, and one polynomial
-per segment cannot follow it (the plain fit stops far above the optimum there). In
+per segment does not follow it (the plain fit stops 30-93% above the optimum there). In
 `m` pieces each chart covers `1/m` of the turn.
 
 Derivatives with respect to the keys, times and end velocities: the implicit function
