@@ -1476,7 +1476,9 @@ def fit_minimal_acceleration(
       interval stops far above the optimum (README: Status). The curve's `times` and
       `keys` then hold the knots too (every `m`-th row a key) and `stats` the knots'
       BFGS steps (`num_knot_steps`); the fit takes ~20-100 times as long, and a
-      gradient through it compiles in ~1 minute.
+      gradient through it compiles in ~1 minute. BFGS keeps a dense inverse Hessian of
+      the knots' `3 (m - 1) (n - 1)` unknowns: with 4 pieces ~650 MB at 1000 keys, so
+      not for many more (and no threads or windows, as the default has).
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;
