@@ -1180,15 +1180,19 @@ def _key_hessian(hess: Array, weight: Array, mask: Array) -> tuple[Array, Array,
     hll = hess[:, _Z_LEFT, _Z_LEFT]
     hlr = jnp.zeros((n - 1, b, b), dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
     hrr = jnp.zeros((n - 1, b, b), dtype).at[:, :6, :6].set(hess[:, _Z_RIGHT, _Z_RIGHT])
+    return _pinned_blocks(hll, hlr, hrr, weight, mask)
+
+
+def _pinned_blocks(hll, hlr, hrr, weight, mask) -> tuple[Array, Array, Array]:
+    """Per-segment blocks `(n-1, b, b)` in its left and right node's unknowns (`hll`,
+    `hlr`, `hrr`) summed into the block-tridiagonal `(diag, lower, upper)` `(n, b, b)`, as
+    `W H W + diag(mask)`, `W = diag(weight)` (`(n, b)`, zero at the pinned unknowns:
+    decoupled, unit curvature)."""
+    n, b = weight.shape
+    dtype = hll.dtype
     diag = jnp.zeros((n, b, b), dtype).at[:-1].add(hll).at[1:].add(hrr)
     upper = jnp.zeros((n, b, b), dtype).at[:-1].set(hlr)
     lower = jnp.zeros((n, b, b), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
-    return _pinned(diag, lower, upper, weight, mask)
-
-
-def _pinned(diag, lower, upper, weight, mask) -> tuple[Array, Array, Array]:
-    """Block-tridiagonal `(diag, lower, upper)` `(n, b, b)` as `W H W + diag(mask)`, `W =
-    diag(weight)` (`(n, b)`, zero at the pinned unknowns: decoupled, unit curvature)."""
     w = weight[:, :, None]
     diag = diag * w * weight[:, None, :] + jax.vmap(jnp.diag)(mask.astype(diag.dtype))
     upper = upper * w * jnp.roll(weight, -1, axis=0)[:, None, :]
@@ -2056,16 +2060,25 @@ def _fixed_unknowns(keys: Array, mask: Array, v0: Array, v1: Array) -> Array:
 
 def _solution(times, keys, mask, v0, v1, solver, max_steps: int):
     """`_solved`'s curve and the unknowns `x` `(n, BLOCK)` it was built from."""
-    keys = unflip(keys)
-    fixed = _fixed_unknowns(keys, mask, v0, v1)
-    problem = _Problem(times, keys, mask, fixed)
-
+    problem = _problem_of(times, keys, mask, v0, v1)
     y0 = problem.effective(_warm_start(problem))
 
     # Solve on values only; derivatives come from `_implicit` (the implicit function
     # theorem with the banded Hessian), whatever the solver.
     frozen = jax.lax.stop_gradient(problem)
     x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps)
+    return _curve_of(problem, x, result, stats)
+
+
+def _problem_of(times, keys, mask, v0, v1) -> _Problem:
+    """The fit's problem: the keys unflipped, the clamped ends' unknowns pinned."""
+    keys = unflip(keys)
+    return _Problem(times, keys, mask, _fixed_unknowns(keys, mask, v0, v1))
+
+
+def _curve_of(problem: _Problem, x: Array, result, stats) -> tuple[MinimalAcceleration, Array]:
+    """The curve of `problem`'s solution `x`, carrying its implicit derivative, and `x`."""
+    times, keys = problem.times, problem.keys
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
     curve = MinimalAcceleration(

@@ -48,9 +48,11 @@ from ._curve import unflip
 from ._minimal import (
     BLOCK,
     QUAD_ORDER,
+    _curve_of,
     _fixed_unknowns,
     _one_segment,
-    _pinned,
+    _pinned_blocks,
+    _problem_of,
     _segment_energy,
     _solution,
     _solved,
@@ -168,10 +170,7 @@ def _implicit_knots_jvp(pieces, primals, tangents):
     hll = hess[:, _LEFT][:, :, _LEFT]
     hlr = hess[:, _LEFT] @ place  # (S, NODE, NODE)
     hrr = place.T @ hess @ place
-    diag = jnp.zeros((count, NODE, NODE), dtype).at[:-1].add(hll).at[1:].add(hrr)
-    upper = jnp.zeros((count, NODE, NODE), dtype).at[:-1].set(hlr)
-    lower = jnp.zeros((count, NODE, NODE), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
-    du = -block_thomas(*_pinned(diag, lower, upper, free, pinned), dg)
+    du = -block_thomas(*_pinned_blocks(hll, hlr, hrr, free, pinned), dg)
 
     # the knots' turns `eps`, as tangents of their rotations: `dn = n (0, eps / 2)`
     eps = du[:-1, BLOCK:].reshape(inner.shape[0], pieces, 3)[:, 1:]
@@ -219,12 +218,13 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     knot_solver = _knot_solver(keys.dtype)
     sol = optx.minimise(objective, knot_solver, y0, args, max_steps=KNOT_STEPS, throw=False)
     inner = _mul(bases, _exp_pure(0.5 * scale * jax.lax.stop_gradient(sol.value)))
-    frozen = jax.lax.stop_gradient((_knot_times(times, pieces), keys, v0, v1))
-    at, k, w0, w1 = frozen
-    x = _solution(at, _node_rotations(k, inner), mask, w0, w1, solver, max_steps)[1]
+    at, k, w0, w1 = jax.lax.stop_gradient((t_all, keys, v0, v1))
+    solved, x = _solution(at, _node_rotations(k, inner), mask, w0, w1, solver, max_steps)
+    # that solve's curve again, from its unknowns, now carrying the derivatives through
+    # the knots (`_implicit_knots`) and through the fit (`_implicit`)
     inner = _implicit_knots(pieces, inner, jax.lax.stop_gradient(x), times, keys, v0, v1, mask)
-    knots = _node_rotations(keys, inner)
-    curve = _solved(_knot_times(times, pieces), knots, mask, v0, v1, solver, max_steps)
+    problem = _problem_of(t_all, _node_rotations(keys, inner), mask, v0, v1)
+    curve = _curve_of(problem, x, solved.result, solved.stats)[0]
     failed = sol.result != optx.RESULTS.successful
     result = optx.RESULTS.where(failed, sol.result, curve.result)
     stats = dict(curve.stats, num_knot_steps=sol.stats["num_steps"], knots_solved=~failed)
