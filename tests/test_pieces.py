@@ -6,13 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from scipy.spatial.transform import Rotation
 
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
 
-from .test_riemannian_cubic import _start, riemannian_cubic
+from .test_riemannian_cubic import _start, clamped_ends, riemannian_cubic
 from .test_splines import walk
 
 
@@ -28,12 +27,6 @@ def _optimum(times, keys, curve, ends=None):
     return min(found)
 
 
-def _clamped(times, keys, seed):
-    v = np.random.default_rng(seed + 100).normal(size=(2, 3))
-    ends = Rotation.from_quat(keys[[0, -1]], scalar_first=True).inv().apply(v)
-    return dict(start_velocity=v[0], end_velocity=v[1]), ends
-
-
 # (step in degrees, clamped ends). The long-interval walk (seed 3: 1.57 s beside
 # 0.40-0.78 s), where one chart per interval stops 2.9e-5 above the optimum at 135
 # degrees (clamped 1.5e-5) and 30-93% above it from 150 degrees
@@ -47,7 +40,7 @@ SPINS = [(135, False), (150, False), (175, True)]
 @pytest.mark.parametrize(("step", "clamped"), SPINS)
 def test_pieces_reach_the_optimum_that_spins_around(step, clamped):
     times, keys = walk(6, step, seed=3)
-    kwargs, ends = _clamped(times, keys, 3) if clamped else ({}, None)
+    kwargs, ends = clamped_ends(keys, 3) if clamped else ({}, None)
     plain = qs.fit_minimal_acceleration(times, keys, **kwargs)
     curve = qs.fit_minimal_acceleration(times, keys, pieces=4, **kwargs)
     j_true = _optimum(times, plain.keys, curve, ends)

@@ -151,6 +151,14 @@ def _start(curve, times, pieces=1):
     )
 
 
+def clamped_ends(keys, seed):
+    """Random world-frame end velocities of `seed`: the fit's arguments, and the same
+    velocities in the end keys' body frames (the shooting's `ends`)."""
+    v = np.random.default_rng(seed + 100).normal(size=(2, 3))
+    ends = Rotation.from_quat(keys[[0, -1]], scalar_first=True).inv().apply(v)
+    return dict(start_velocity=v[0], end_velocity=v[1]), ends
+
+
 # (keys, step in degrees, seed, clamped ends, bound on J's excess over the optimum,
 # measured 4.6e-11, 1.3e-7, 2.1e-6, 1.9e-10, 1.4e-7 and 3.6e-6 with three bubbles per
 # segment; with two, 7.5e-10, 8.9e-7, 1.8e-5, 3.4e-8, 2.1e-6 and 1.2e-5; before the
@@ -176,12 +184,7 @@ CASES = [
 @pytest.mark.parametrize(("n", "step", "seed", "clamped", "bound"), CASES)
 def test_fit_is_within_its_bound_of_the_riemannian_cubic(n, step, seed, clamped, bound):
     times, keys = walk(n, step, seed=seed)
-    ends, kwargs = None, {}
-    if clamped:
-        v = np.random.default_rng(seed + 100).normal(size=(2, 3))
-        kwargs = dict(start_velocity=v[0], end_velocity=v[1])
-        to_body = Rotation.from_quat(keys[[0, -1]], scalar_first=True).inv()
-        ends = to_body.apply(v)
+    kwargs, ends = clamped_ends(keys, seed) if clamped else ({}, None)
     curve = qs.fit_minimal_acceleration(times, keys, **kwargs)
     u, left, j_true = riemannian_cubic(times, curve.keys, _start(curve, times), ends)
     assert left < 1e-12, left  # the shooting conditions hold
