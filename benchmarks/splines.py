@@ -413,12 +413,14 @@ LONG_INTERVAL = (0.75, 0.40, 1.57, 0.76, 0.78)
 
 
 def bench_pieces(rounds: int = 5):
-    """One chart per interval (the default) against `pieces=4` (free knots) on 6 keys:
-    `J` of each, and the times of both in alternating rounds (medians)."""
+    """One chart per interval (the default) against `pieces=4` (free knots) on 6 keys,
+    and on 100 and 1000 at 90 degrees: `J` of each, and the times of both in alternating
+    rounds (medians)."""
     rows = []
-    cases = [(60, False), (150, False), (175, False), (150, True), (175, True)]
-    for step, long_interval in cases:
-        times, keys = walk(6, step, seed=step)
+    cases = [(6, 60, False), (6, 150, False), (6, 175, False), (6, 150, True), (6, 175, True)]
+    cases += [(100, 90, False), (1000, 90, False)]
+    for n, step, long_interval in cases:
+        times, keys = walk(n, step, seed=step)
         if long_interval:
             times = np.concatenate([[0.0], np.cumsum(LONG_INTERVAL)])
         t, k = jnp.asarray(times), jnp.asarray(keys)
@@ -440,6 +442,7 @@ def bench_pieces(rounds: int = 5):
         j1, j4 = float(qs.energy(one, order=32)), float(qs.energy(four, order=32))
         rows.append(
             {
+                "n": n,
                 "step_deg": step,
                 "long_interval": long_interval,
                 "J_one": j1,
@@ -447,7 +450,7 @@ def bench_pieces(rounds: int = 5):
                 "excess": (j1 - j4) / j4,
                 "one_ms": 1e3 * statistics.median(timed["one"]),
                 "four_ms": 1e3 * statistics.median(timed["four"]),
-                "knot_steps": int(four.stats["num_knot_steps"]),
+                "newton_steps": int(four.stats["num_steps"]),
                 **({} if rows else {"first_call_s": first}),
             }
         )
@@ -651,22 +654,23 @@ def markdown(results) -> str:
     pc = results.get("pieces")
     if pc:
         out.append(
-            "One chart per interval (the default) against `pieces=4` (free knots), 6 keys "
-            "at uneven times (long interval: intervals "
+            "One chart per interval (the default) against `pieces=4` (free knots) at uneven "
+            "times (long interval: intervals "
             + ", ".join(f"{h:g}" for h in LONG_INTERVAL)
             + f" s), natural ends; times: medians of alternating rounds; the first call of "
             f"`pieces=4` (trace, compile, run) {pc[0]['first_call_s']:.0f} s:\n"
         )
         out.append(
-            "| step | times | J, one chart | J, 4 pieces | one chart above by | one chart (ms) "
-            "| 4 pieces (ms) | knots' BFGS steps |\n"
-            "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"
+            "| keys | step | times | J, one chart | J, 4 pieces | one chart above by "
+            "| one chart (ms) | 4 pieces (ms) | Newton steps |\n"
+            "| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"
         )
         for r in pc:
             out.append(
-                f"| {r['step_deg']} deg | {'long interval' if r['long_interval'] else 'uneven'} | "
+                f"| {r.get('n', 6)} | {r['step_deg']} deg | "
+                f"{'long interval' if r['long_interval'] else 'uneven'} | "
                 f"{r['J_one']:.6f} | {r['J_four']:.6f} | {r['excess']:.1e} | "
-                f"{r['one_ms']:.1f} | {r['four_ms']:.0f} | {r['knot_steps']} |"
+                f"{r['one_ms']:.1f} | {r['four_ms']:.0f} | {r['newton_steps']} |"
             )
         out.append("")
     out.append("Energy J (rad^2/s^3), 20 keys at uneven times, natural ends for quatjax:\n")

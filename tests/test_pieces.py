@@ -10,6 +10,7 @@ import pytest
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
+from quatjax.splines import _pieces as pc
 
 from .test_riemannian_cubic import _start, clamped_ends, riemannian_cubic
 from .test_splines import walk
@@ -79,7 +80,8 @@ def test_pieces_agree_with_one_chart_where_it_is_accurate():
     times, keys = walk(6, 60, seed=0)
     plain = qs.fit_minimal_acceleration(times, keys)
     curve = qs.fit_minimal_acceleration(times, keys, pieces=4)
-    assert int(curve.stats["num_knot_steps"]) > 0 and bool(curve.stats["knots_solved"])
+    assert curve.result == optx.RESULTS.successful
+    assert int(curve.stats["num_steps"]) > 0 and int(curve.stats["num_start_steps"]) > 0
     j_plain, j = float(qs.energy(plain, order=32)), float(qs.energy(curve, order=32))
     assert abs(j - j_plain) < 1e-9 * j_plain, (j, j_plain)
     t = np.linspace(times[0], times[-1], 501)
@@ -125,13 +127,6 @@ def test_pieces_check_their_inputs_and_report_their_solve():
     assert curve.result != optx.RESULTS.successful
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=0`"):
         qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0)
-    # the knots' own solve not converged: its own account
-    stats = dict(curve.stats, knots_solved=jnp.array(False), num_knot_steps=jnp.array(1024))
-    failed = eqx.tree_at(
-        lambda c: (c.result, c.stats), curve, (optx.RESULTS.nonlinear_max_steps_reached, stats)
-    )
-    message = m._unsolved_message(failed, 256)
-    assert "The BFGS solve for the knots (`pieces`) stopped after 1024 steps" in message
 
 
 def _sampled(r, times, velocity=None):
@@ -152,11 +147,9 @@ def test_pieces_under_vmap_equal_the_eager_fits():
     eager = [qs.fit_minimal_acceleration(TIMES, k, pieces=2) for k in keys]
     fit = lambda k: qs.fit_minimal_acceleration(TIMES, k, pieces=2)  # noqa: E731
     batched = eqx.filter_vmap(fit)(keys)
-    # The knots' BFGS stops within its tolerance (1e-8), and another program's rounding
-    # (a caller's jit without the fit's compiler options, XLA's batched kernels) sends it
-    # along another path to there: coefficients 4e-11 (jitted) and 4.7e-9 (batched) from
-    # the eager fits' measured, as the plain fit's unknowns are within ~1e-8 of the limit.
-    close = dict(rtol=0.0, atol=5e-8)
+    # The joint Newton solve converges quadratically: measured, coefficients 3e-14 apart
+    # (XLA's defaults), 3.9e-11 with the test run's compiler options (`tests/conftest.py`).
+    close = dict(rtol=0.0, atol=1e-9)
     for i, c in enumerate(eager):
         np.testing.assert_allclose(batched.coefficients[i], c.coefficients, **close)
         np.testing.assert_allclose(batched.keys[i], c.keys, **close)
@@ -175,25 +168,48 @@ def test_pieces_gradients_agree_with_central_differences():
     point = (jnp.zeros((3, 3)), jnp.asarray(TIMES), jnp.asarray([0.5, -1.0, 2.0]))
 
     @jax.jit
-    def both(*p):  # forward and reverse mode from one linearisation: one compile
-        _, linear = jax.linearize(_sampled, *p)
-        return linear(*tangent), jax.linear_transpose(linear, *p)(jnp.ones((), p[0].dtype))
+    def both(*p):  # the value, forward and reverse mode from one linearisation: one compile
+        value, linear = jax.linearize(_sampled, *p)
+        transposed = jax.linear_transpose(linear, *p)(jnp.ones((), p[0].dtype))
+        return value, linear(*tangent), transposed
 
-    forward, grad = both(*point)
+    value, forward, grad = both(*point)
     reverse = float(sum(jnp.sum(g * d) for g, d in zip(grad, tangent, strict=True)))
-    value = jax.jit(_sampled)
-    # under `jit` (without the fit's compiler options) as eager, to the knots' tolerance
-    # (the fit's unknowns within ~1e-8: `test_pieces_under_vmap_equal_the_eager_fits`)
+    # under `jit` (without the fit's compiler options) as eager: measured 8.5e-15 apart
     eager = float(_sampled(*point))
-    assert abs(float(value(*point)) - eager) < 1e-7 * abs(eager), (value(*point), eager)
-    eps = 3e-4
+    assert abs(float(value) - eager) < 1e-12 * abs(eager), (value, eager)
+    eps = 1e-4  # (eager, as the other tests' fits of this shape: their compiled program)
     plus, minus = ([p + s * eps * d for p, d in zip(point, tangent, strict=True)] for s in (1, -1))
-    central = float(value(*plus) - value(*minus)) / (2 * eps)
+    central = float(_sampled(*plus) - _sampled(*minus)) / (2 * eps)
     scale = abs(central)
-    # Reverse and forward mode differ by rounding. Central differences scatter around
-    # them by the knots' solve's tolerance (BFGS to 1e-8 in the scaled knots), which
-    # moves the samples by ~1e-9: measured, along the keys, times and velocity apart, at
-    # steps 1e-3, 3e-4, 1e-4 and 3e-5, 0.3-3.2e-6 (keys), 0.007-9.6e-6 (times) and
-    # 0.003-3.1e-6 (velocity) of the derivative, the most at the smallest step.
+    # Reverse and forward mode differ by rounding; central differences by their
+    # truncation, O(eps^2): measured 9.9e-7, 8.9e-8, 9.9e-9 and 7.8e-10 of the
+    # derivative at steps 1e-3, 3e-4, 1e-4 and 3e-5 (when the knots were solved by BFGS
+    # to 1e-8, its tolerance had kept them at 0.3-9.6e-6 whatever the step).
     assert abs(reverse - float(forward)) < 1e-10 * scale, (reverse, forward)
-    assert abs(reverse - central) < 2e-6 * scale, (reverse, central)
+    assert abs(reverse - central) < 1e-7 * scale, (reverse, central)
+
+
+def test_joint_derivatives_equal_automatic_differentiation():
+    """The joint problem's per-segment gradient and Hessian in closed form (with the
+    chain through the knots' turns) against `jax.hessian` of the segment's energy, at
+    random unknowns, turns and intervals (the entries in `h` alone are left out: the
+    joint problem does not use them)."""
+    rng = np.random.default_rng(4)
+    count = 3
+    u = jnp.asarray(0.4 * rng.normal(size=(count + 1, pc.NODE)))
+    nodes = qj.normalize(jnp.asarray(rng.normal(size=(count + 1, 4))))
+    h = jnp.asarray(rng.uniform(0.4, 1.6, count))
+    value, grad, hess = jax.jit(pc._segment_derivatives)(u, nodes, h)
+    a = jnp.concatenate(
+        [u[:-1, : m.BLOCK], u[1:, :6], u[:-1, m.BLOCK :], u[1:, m.BLOCK :], h[:, None]], axis=1
+    )
+    energy = pc._segment_energy_at
+    args = (a, nodes[:-1], nodes[1:])
+    np.testing.assert_allclose(value, jax.vmap(energy)(*args), rtol=1e-13)
+    ref_grad = jax.vmap(jax.grad(energy))(*args)
+    ref_hess = jax.vmap(jax.hessian(energy))(*args)
+    close = dict(rtol=0.0, atol=1e-12 * float(jnp.abs(ref_hess).max()))
+    np.testing.assert_allclose(grad[:, :-1], ref_grad[:, :-1], **close)
+    np.testing.assert_allclose(hess[:, :-1], ref_hess[:, :-1], **close)
+    np.testing.assert_allclose(hess[:, :, :-1], ref_hess[:, :, :-1], **close)

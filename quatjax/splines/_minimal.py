@@ -729,12 +729,14 @@ def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _segment_hessian(
-    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None, rule=None
-) -> Array | tuple[Array, Array]:
+    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None, rule=None, steps=False
+) -> Array | tuple[Array, ...]:
     """The Hessian `(S, SEGMENT, SEGMENT)` of each segment's energy `E = |res|^2 / 2` in
     its `SEGMENT` unknowns (`z[:, :SEGMENT]`), with the energy's quadrature at `order` nodes; with
     `dtheta` `(S, 4)`, also the derivative of the gradient along the segment's other
-    inputs, `(delta, h)` (`_input_tangent`).
+    inputs, `(delta, h)` (`_input_tangent`); with `steps` as well, also `dE / d delta`
+    `(S, 3)` and its derivative along `dtheta` (`_step_gradient`: the fit in pieces,
+    whose knots turn the steps).
 
     With `y_g = (r, r', r'')` at node `g`, linear in the `DATA - 2` Hermite data `D` of the
     unknowns (`y_g = P_g D`, `P_g = phi^(d)(u_g) h^-d x I_3`), and `D` linear in the
@@ -787,7 +789,7 @@ def _segment_hessian(
     h3 = h[:, None, None]
     mu = jnp.concatenate([h3 * gd[:, (1, 4)], h3 * h3 * gd[:, (2, 5)]], axis=-1).swapaxes(0, 1)
     if dtheta is not None:
-        tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu)
+        tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu, steps)
     sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
     curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
     # (The unknown data padded to 8 with a zero column for this product, so that the
@@ -815,17 +817,28 @@ def _segment_hessian(
     h_rho = -jnp.einsum("eslp,eslm,esmq->espq", dmat, w_c, dmat)
     right = slice(BLOCK, BLOCK + 3)
     hess = hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, right, right].add(h_rho[1])
-    return hess if dtheta is None else (hess, tangent)
+    if dtheta is None:
+        return hess
+    return (hess, *tangent) if steps else (hess, tangent)
 
 
-def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array:
+def _step_gradient(rho, w, a, gd, mu) -> Array:
+    """`dE / d delta` `(S, 3)`: through each end's `rho = -+delta / 2`, directly (the data
+    `D_0 = rho_0`, `D_3 = rho_1`) and through its rates' data `_end_data(rho, omega,
+    alpha)` (`mu = dE / d (rdot, rddot)`, per end)."""
+    through = jax.vjp(lambda r: _end_data(r, w, a), rho)[1]((mu[..., 0:3], mu[..., 3:6]))[0]
+    return 0.5 * (gd[:, 3] + through[1] - gd[:, 0] - through[0])
+
+
+def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu, steps=False):
     """`d (dE / d unknowns)` `(S, SEGMENT)` along `dtheta = (d delta, d h)` `(S, 4)`, the
     unknowns fixed, from the pieces of `_segment_hessian` (`_segment_gradient`'s steps
     differentiated: the node values `y_g = P_g D` move with the data `D` and with the
     `h^-d` of `P_g`, the node gradients by the node curvatures `d2E / d y_g^2`, the
     weights `s_g^2 = h w_g` by `dh / h`; each end's data `_end_data(-+delta / 2, omega,
     alpha)` and the transposed Jacobian of them by forward mode in `delta`; `gd = dE / d
-    D` and `mu = dE / d rho` (per end) as the Hessian has them).
+    D` and `mu = dE / d rho` (per end) as the Hessian has them). With `steps`, `(that,
+    g, dg)`: `g = dE / d delta` (`_step_gradient`) and its derivative `dg` along `dtheta`.
     """
     s_count, order = grad_y.shape[:2]
     h = z[:, -1]
@@ -862,7 +875,15 @@ def _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu) -> Array
     tangent = jax.jvp(end_vjp, (rho, (mu[..., 0:3], mu[..., 3:6])), (drho, dmu))[1]
     tangent = [(tangent[0][e], tangent[1][e]) for e in (0, 1)]
     out = [*tangent[0], *dgd[:, 6:DATA].swapaxes(0, 1), *tangent[1]]
-    return jnp.concatenate(out, axis=-1)
+    out = jnp.concatenate(out, axis=-1)
+    if not steps:
+        return out
+    g, dg = jax.jvp(
+        lambda r, g, m: _step_gradient(r, w, a, g, m),
+        (rho, gd, mu),
+        (drho, dgd, jnp.concatenate(dmu, axis=-1)),
+    )
+    return out, g, dg
 
 
 @jax.custom_jvp
@@ -1278,8 +1299,9 @@ class MinimalAcceleration(AbstractCurve):
     `accelerations` `(n, 3)`: body angular velocity and acceleration at the keys;
     `result`: an `optimistix.RESULTS`; `stats`: the solver's statistics (e.g.
     `num_steps`). A fit with `pieces=m > 1` holds its knots as keys: `times`, `keys` and
-    the rest have a row per key and knot (every `m`-th a key), and `stats` adds
-    `num_knot_steps` and `knots_solved`.
+    the rest have a row per key and knot (every `m`-th a key); its `result` and `stats`
+    are the joint solve's over keys and knots, and `stats` adds `num_start_steps`, the
+    steps of the fit it starts from.
     """
 
     times: Float[Array, " n"]
@@ -1478,11 +1500,13 @@ def fit_minimal_acceleration(
       knots alike: for key sets on which the curve spins once around between keys
       (a long interval beside short ones at large steps), where one chart per
       interval stops far above the optimum (README: Status). The curve's `times` and
-      `keys` then hold the knots too (every `m`-th row a key) and `stats` the knots'
-      BFGS steps (`num_knot_steps`); the fit takes ~20-100 times as long, and a
-      gradient through it compiles in ~1 minute. BFGS keeps a dense inverse Hessian of
-      the knots' `3 (m - 1) (n - 1)` unknowns: with 4 pieces ~650 MB at 1000 keys, so
-      not for many more (and no threads or windows, as the default has).
+      `keys` then hold the knots too (every `m`-th row a key). The fit's unknowns and
+      the knots' rotations are solved together by damped Newton steps on their
+      block-tridiagonal Hessian (`_pieces`: O(n) per step, 2-18 steps from the fit
+      through keys and knots), started by two fits (`solver`, `max_steps`, which also
+      limits the joint solve): with 4 pieces 5-16 times the time of the default on 6
+      keys, 16 at 100 and 34 at 1000; a first call takes ~35 s, and a gradient through
+      it 72 s to compile (no threads or windows, as the default has).
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;
@@ -1529,7 +1553,8 @@ def fit_minimal_acceleration(
         masks = (mask, _end_mask(max(pieces * (n - 1) + 1, 2), clamp))
         curve = _fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces)
         unsolved = curve.result != optx.RESULTS.successful
-        return _thrown(curve, unsolved, solver, max_steps) if throw else curve
+        # (the result is the joint solve's, a `BlockNewton` of its own: `_pieces`)
+        return _thrown(curve, unsolved, None, max_steps) if throw else curve
     args = (times, keys, mask, v0, v1, solver, max_steps, throw)
     alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
@@ -1979,12 +2004,6 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -
     """What an eager fit that did not converge raises (`throw=True`): what stopped its
     solve, and what to try (`solver`: the fit's, `None` for the default)."""
     keep = "`throw=False` returns the curve as it is, with `curve.result` and `curve.stats`."
-    if "knots_solved" in curve.stats and not bool(curve.stats["knots_solved"]):
-        steps = int(curve.stats["num_knot_steps"])
-        return (
-            f"{optx.RESULTS[curve.result]} The BFGS solve for the knots (`pieces`) stopped "
-            f"after {steps} steps without converging; {keep}"
-        )
     if bool(curve.result == optx.RESULTS.nonlinear_max_steps_reached):
         if solver is None or (isinstance(solver, BlockNewton) and solver.careful):
             remedy = "a larger `max_steps` may converge"

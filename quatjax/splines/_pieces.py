@@ -1,20 +1,17 @@
 """The minimal-acceleration fit with each key interval cut into pieces at free knots.
 
 `fit_minimal_acceleration(..., pieces=m)`: each interval `[t_i, t_i+1]` is cut at
-`m - 1` evenly spaced inner knots whose rotations `k_ij` are unknowns too, and the fit
-is the curve of least `J` through the keys *and* the knots, over the knots:
+`m - 1` evenly spaced inner knots whose rotations are unknowns too, and the fit is the
+curve of least `J` through the keys *and* the knots, over both:
 
-    J*(e) = min_x J(x; keys, k(e)),    k_ij = b_ij Exp(e_ij),
+    min over x, e of J(x; keys, k(e)),    k_ij = b_ij Exp(e_ij),
 
-`x` the unknowns of the fit through every key and knot (`_minimal`, solved by its
-own solver), `b_ij` the plain fit's rotations at the knots' times, and `e` the
-knots' rotation vectors, found by BFGS (`optimistix.BFGS`) on `J*(e)`. Its gradient
-is the partial derivative of `J` in the knots at the inner optimum `x*(e)` (the
-envelope theorem), which the fit's implicit derivative gives; at a minimum of `J*`
-the curve is a Riemannian cubic across each knot as well as C2 there (a knot carries
-no constraint, so the Euler-Lagrange constant `omega'' + omega x omega'` does not jump
-there), so that the curve with `m` pieces is the fit of the keys, with `m` charts per
-key interval instead of one ("variable projection": Golub & Pereyra 1973).
+`x` the fit's unknowns at every key and knot (`_minimal`: body rates, accelerations and
+bubbles), `b_ij` the one-chart fit's rotations at the knots' times and `e` the knots'
+turns (rotation vectors). At the minimum the gradient of `J` in a knot's turn is zero,
+so the curve has no kink in its Euler-Lagrange constant `omega'' + omega x omega'`
+there (a knot carries no constraint) and is C2 there, as at a key: the fit of the keys
+with `m` charts per key interval instead of one.
 
 Why: on a long key interval beside short ones, where the curve arrives and leaves
 fast, the least-`J` curve may spin on, once around S^3, rather than stop and turn back
@@ -23,10 +20,20 @@ centre, where `Exp` folds the sphere `|r| = 2 pi` onto one point, and one polyno
 per segment does not follow it (the plain fit stops 30-93% above the optimum there). In
 `m` pieces each chart covers `1/m` of the turn.
 
+The solve: damped Newton (`BlockNewton`) on `x` and `e` together. Each segment's energy
+depends on its two nodes' unknowns alone, so the joint Hessian is block tridiagonal in
+the nodes (blocks of `NODE = 18`), assembled from each segment's Hessian in its `A = 28`
+inputs (`jax.hessian`, forward over reverse mode), and each step is one block Thomas
+solve: O(n) time and memory. It starts from the fit through the keys and the one-chart
+fit's rotations at the knots (`e = 0`). Measured against the first design, BFGS
+(`optimistix.BFGS`) on the reduced energy `J*(e) = min_x J` with its gradient from the
+fit's implicit derivative (variable projection, Golub & Pereyra 1973), on walks of 6 keys
+with 4 pieces: 2-14 Newton steps against 23-95 BFGS steps, `J` equal to 1e-14; BFGS also
+kept a dense inverse Hessian of the knots' `3 (m-1)(n-1)` turns (~650 MB at 1000 keys).
+
 Derivatives with respect to the keys, times and end velocities: the implicit function
-theorem in the keys' and knots' unknowns together (`_implicit_knots`), whose Hessian is
-block tridiagonal in the nodes like the fit's; a gradient through a fit in pieces
-compiles in ~1 minute (the BFGS solve of fits, with their gradients, is in its primal).
+theorem in the keys' and knots' unknowns together (`_implicit_knots`), with the same
+joint Hessian.
 """
 
 from __future__ import annotations
@@ -38,25 +45,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array
+from jaxtyping import Array, Bool, Float
 
 from .._algebra import _conj, _mul
 from .._expmap import _exp_pure
 from ._banded import block_thomas
 from ._classic import _rel_log
-from ._curve import unflip
 from ._minimal import (
     BLOCK,
     QUAD_ORDER,
+    MinimalAcceleration,
     _curve_of,
     _fixed_unknowns,
     _one_segment,
     _pinned_blocks,
-    _problem_of,
-    _segment_energy,
-    _solution,
+    _Problem,
+    _segment_gradient,
+    _segment_hessian,
+    _solve_members,
     _solved,
+    _unknown_scale,
+    _warm_start,
 )
+from ._newton import BlockNewton
 
 
 def _knot_times(times: Array, pieces: int) -> Array:
@@ -72,32 +83,10 @@ def _node_rotations(keys: Array, inner: Array) -> Array:
     return jnp.concatenate([rows, keys[-1:]])
 
 
-def _knots(keys: Array, bases: Array, e: Array) -> Array:
-    """The keys with the knots `b_ij Exp(e_ij)` between them, `(m (n-1) + 1, 4)`;
-    `bases`, `e`: `(n-1, m-1, 4)` and `(n-1, m-1, 3)`."""
-    return _node_rotations(keys, _mul(bases, _exp_pure(0.5 * e)))
-
-
-# The most steps of the BFGS solve over the knots. Measured with 4 pieces (float64):
-# 11-23 on walks of 6 and 12 keys at 60 degrees, 32-97 at 150-175 degrees, 58-100 on
-# long-interval walks at 135-175 degrees (`benchmarks/splines.py --only pieces` and the
-# oracle's walks).
-KNOT_STEPS = 1024
-
-
-def _knot_solver(dtype) -> optx.BFGS:
-    """BFGS on the knots' rotation vectors: `J*` converges quadratically in them, so
-    1e-8 (float64) or 1e-4 (float32) leaves it at rounding. (Measured: at 1e-11 the
-    samples of three fits moved by less than 1e-7 rad, the rounding of that
-    comparison, and `J` by 5e-15, in up to 5.7x the steps.)"""
-    tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return optx.BFGS(rtol=tol, atol=tol)
-
-
-# The knots' derivative. Each node (key or knot) has `NODE` unknowns in its joint
-# system: the fit's `BLOCK` unknowns `x`, then the rotation vector `e` of a change of its
-# rotation, `n Exp(e)`. A segment's energy is a function of `A` inputs: its left node's
-# `x`, its right node's `omega` and `alpha`, the two nodes' `e`, and its length `h`.
+# Each node (key or knot) has `NODE` unknowns in the joint problem: the fit's `BLOCK`
+# unknowns `x`, then the rotation vector `e` of a turn of its rotation, `n Exp(e)`. A
+# segment's energy is a function of `A` inputs: its left node's `x`, its right node's
+# `omega` and `alpha`, the two nodes' `e`, and its length `h`.
 NODE = BLOCK + 3
 A = BLOCK + 6 + 6 + 1
 _LEFT = np.r_[0:BLOCK, BLOCK + 6 : BLOCK + 9]  # the left node's, in its order
@@ -105,49 +94,175 @@ _RIGHT = np.r_[BLOCK : BLOCK + 6, BLOCK + 9 : BLOCK + 12]  # the right node's
 _AT_RIGHT = np.r_[0:6, BLOCK:NODE]  # where those go in the right node's unknowns
 
 
+def _step_between(turns: Array, left: Array, right: Array) -> Array:
+    """`delta = 2 Log(l* r)` `(3,)` between the nodes `left`, `right` turned by `turns =
+    (e_left, e_right)` `(6,)`, `l = left Exp(e_left)`, `r = right Exp(e_right)`.
+
+    The quaternions as they are, not the shorter step: smooth in the turns, so that a
+    piece's step may grow past 180 degrees along a solve (the curve is then built on the
+    same nodes, not unflipped).
+    """
+    turned = _mul(left, _exp_pure(0.5 * turns[:3])), _mul(right, _exp_pure(0.5 * turns[3:]))
+    return 2.0 * _rel_log(*turned)
+
+
 def _segment_energy_at(a: Array, left: Array, right: Array) -> Array:
-    """One segment's energy at its inputs `a` `(A,)`, its nodes' rotations `left`,
-    `right` turned by `Exp(e)`: `_one_segment`'s squares summed."""
-    e_left, e_right = a[BLOCK + 6 : BLOCK + 9], a[BLOCK + 9 : BLOCK + 12]
-    turned = _mul(left, _exp_pure(0.5 * e_left)), _mul(right, _exp_pure(0.5 * e_right))
-    delta = 2.0 * _rel_log(*turned)
+    """One segment's `E = |res|^2 / 2` at its inputs `a` `(A,)`, its nodes' rotations
+    `left`, `right` turned (`_step_between`): the definition that `_segment_derivatives`
+    differentiates in closed form (and the tests by `jax.hessian`)."""
+    delta = _step_between(a[BLOCK + 6 : BLOCK + 12], left, right)
     z = jnp.concatenate([a[: BLOCK + 6], delta, a[-1:]])
-    return jnp.sum(_one_segment(z) ** 2)
+    return 0.5 * jnp.sum(_one_segment(z) ** 2)
+
+
+def _segment_derivatives(u: Array, nodes: Array, h: Array):
+    """Each segment's `E = |res|^2 / 2` `(N-1,)`, its gradient `(N-1, A)` and Hessian
+    `(N-1, A, A)` in its inputs, at the nodes' joint unknowns `u` `(N, NODE)`, in closed
+    form but for the turns' own small chain (below). The entries in `h` alone (its
+    gradient and `d2E / dh2`) are zero: the joint problem has no `h` among its unknowns,
+    and its implicit derivative reads only the Hessian's columns in `h`.
+
+    By the chain rule through the step `delta(e_left, e_right)` between the turned
+    nodes (`_step_between`, `D = d delta / d e` and its second derivatives by
+    automatic differentiation of that quaternion function of 6 inputs): the gradient
+    and Hessian in the fit's unknowns (`_segment_gradient`, `_segment_hessian`), their
+    mixed derivatives `E_u theta` with `theta = (delta, h)` and `dE / d delta` with its
+    derivatives `E_delta theta` (`_input_tangent`, `_step_gradient`, along theta's 4
+    directions); then `H_ee = D^T E_dd D + sum_k (dE / d delta_k) d2 delta_k / d e2`,
+    `H_ue = E_ud D`. Measured against `jax.hessian` of `_segment_energy_at` in all `A`
+    inputs (the first version; the same blocks to rounding, 2e-15): ~0.6-0.8 ms per
+    segment there.
+    """
+    turns = jnp.concatenate([u[:-1, BLOCK:], u[1:, BLOCK:]], axis=1)  # (S, 6)
+    left, right = nodes[:-1], nodes[1:]
+    delta = jax.vmap(_step_between)(turns, left, right)
+    dstep = jax.vmap(jax.jacfwd(_step_between))(turns, left, right)  # (S, 3, 6)
+    d2step = jax.vmap(jax.hessian(_step_between))(turns, left, right)  # (S, 3, 6, 6)
+    z = jnp.concatenate([u[:-1, :BLOCK], u[1:, :6], delta, h[:, None]], axis=1)
+    res, g_u = _segment_gradient(z)
+    count = h.shape[0]
+    # the closed forms along theta's 4 directions; what does not depend on the
+    # direction (the Hessian, `dE / d delta`) unbatched
+    dirs = jnp.broadcast_to(jnp.eye(4, dtype=z.dtype), (count, 4, 4))
+    hessian = functools.partial(_segment_hessian, z, QUAD_ORDER, steps=True)
+    h_uu, h_ut, g_d, h_dt = jax.vmap(hessian, in_axes=2, out_axes=(None, 2, None, 2))(dirs)
+    g_e = jnp.einsum("sk,ski->si", g_d, dstep)
+    grad = jnp.concatenate([g_u, g_e, jnp.zeros_like(h[:, None])], axis=1)
+    h_ue = h_ut[:, :, :3] @ dstep  # (S, SEGMENT, 6)
+    h_ee = jnp.swapaxes(dstep, 1, 2) @ h_dt[:, :, :3] @ dstep
+    h_ee = h_ee + jnp.einsum("sk,skij->sij", g_d, d2step)
+    h_eh = jnp.einsum("ski,sk->si", dstep, h_dt[:, :, 3])
+    top = jnp.concatenate([h_uu, h_ue, h_ut[:, :, 3:]], axis=2)
+    mid = jnp.concatenate([jnp.swapaxes(h_ue, 1, 2), h_ee, h_eh[:, :, None]], axis=2)
+    zero = jnp.zeros((count, 1, 1), z.dtype)
+    last = jnp.concatenate([h_ut[:, None, :, 3], h_eh[:, None], zero], axis=2)
+    hess = jnp.concatenate([top, mid, last], axis=1)
+    return 0.5 * jnp.sum(res * res, axis=1), grad, hess
+
+
+def _node_sums(per_segment: Array, count: int) -> Array:
+    """Per-segment vectors in their inputs `(N-1, A)` summed per node `(N, NODE)`."""
+    out = jnp.zeros((count, NODE), per_segment.dtype).at[:-1].add(per_segment[:, _LEFT])
+    return out.at[1:, _AT_RIGHT].add(per_segment[:, _RIGHT])
+
+
+def _node_blocks(hess: Array, weight: Array, pinned: Array):
+    """Per-segment Hessians `(N-1, A, A)` as the joint block-tridiagonal `(diag, lower,
+    upper)` `(N, NODE, NODE)`: `W H W`, `W = diag(weight)` (zero at the `pinned`
+    unknowns, which are decoupled with unit curvature: `_pinned_blocks`)."""
+    place = jnp.zeros((A, NODE), hess.dtype).at[_RIGHT, _AT_RIGHT].set(1.0)
+    hll = hess[:, _LEFT][:, :, _LEFT]
+    hlr = hess[:, _LEFT] @ place
+    hrr = place.T @ hess @ place
+    return _pinned_blocks(hll, hlr, hrr, weight, pinned)
+
+
+def _pinned_turns(mask: Array, pieces: int) -> Array:
+    """`(N, NODE)` the joint problem's pinned unknowns: the fit's (`mask`, the clamped
+    ends and the last node's bubbles) and the keys' turns."""
+    is_key = (np.arange(mask.shape[0]) % pieces) == 0
+    return jnp.concatenate([mask, jnp.broadcast_to(is_key[:, None], (mask.shape[0], 3))], 1)
+
+
+class _Joint(eqx.Module):
+    """The joint problem in the solver's units `y = u / scale` (`u` the nodes' `x` and
+    `e`), with `T^3 J / 2` (`T` the mean piece) as objective, as the fit's own."""
+
+    nodes: Float[Array, "N 4"]  # the keys and the knots' start rotations (`e = 0`)
+    h: Float[Array, " N-1"]  # the pieces' lengths
+    pinned: Bool[Array, "N 18"]  # `_pinned_turns`
+    fixed: Float[Array, "N 18"]  # the pinned unknowns' values
+    scale: Float[Array, "N 18"]  # `_joint_scale`
+
+    def unknowns(self, y: Array) -> Array:
+        return jnp.where(self.pinned, self.fixed, y * self.scale)
+
+
+def _joint_scale(t_all: Array) -> Array:
+    """`(N, NODE)` units of the joint unknowns: the fit's (`_unknown_scale`), and for a
+    knot's turn `(h / T)^1.5 / sqrt(12.5)`, `h` its pieces' length and `T` the mean.
+
+    The Hessian of `J` in one knot's turn is ~`25 / h^3` (measured: the reduced
+    energy's diagonal times `h^3` was 18-32 on walks at 90 and 150 degrees), so in the
+    objective `T^3 J / 2` this unit makes its diagonal ~1, as the fit's units do the
+    others' (`BlockNewton`'s damping is `lambda I`). (As the unit of BFGS's unknowns,
+    `h^1.5 / 5`, it had cut BFGS's steps from 513 to 102 on the long-interval walk.)
+    """
+    h = jnp.diff(t_all)
+    rel = jnp.concatenate([h, h[-1:]]) / jnp.mean(h)
+    turn = jnp.broadcast_to((rel**1.5 / float(np.sqrt(12.5)))[:, None], (h.shape[0] + 1, 3))
+    return jnp.concatenate([_unknown_scale(t_all), turn], axis=1)
+
+
+def _joint_energy(y: Array, joint: _Joint):
+    """`BlockNewton`'s objective `T^3 J / 2` with its gradient and block Hessian in `y`."""
+    weight = 0.5 * jnp.mean(joint.h) ** 3
+    value, grad, hess = _segment_derivatives(joint.unknowns(y), joint.nodes, joint.h)
+    free = joint.scale * (~joint.pinned).astype(y.dtype)
+    g = weight * free * _node_sums(grad, y.shape[0])
+    return weight * jnp.sum(value), (g, _node_blocks(weight * hess, free, joint.pinned))
+
+
+def _joint_solver(dtype) -> BlockNewton:
+    """`BlockNewton` on the joint problem, every step on its exact Hessian. At 1e-8
+    (float64; 1e-4 float32), as the fit's default solver: `J` converges quadratically."""
+    tol = 1e-8 if dtype == jnp.float64 else 1e-4
+    return BlockNewton(rtol=tol, atol=tol)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _implicit_knots(pieces, inner, x, times, keys, v0, v1, mask):
+def _implicit_knots(pieces, inner, x, hess, times, keys, v0, v1, mask):
     """The identity on the knots `inner` `(n-1, m-1, 4)` of the fit in pieces, carrying
     their derivative w.r.t. `times`, `keys` (unit, unflipped) and the end velocities.
 
     At the optimum in the keys' and knots' unknowns `x` (the fit's, `(N, BLOCK)` for
     `N = m (n-1) + 1` nodes) and the knots' rotations, the gradient of `J` in both is
-    zero; so `d(x, e) = -H^-1 (dg/dtheta) dtheta`, `H` the Hessian of `J` in `(x, e)`
-    (block tridiagonal in the nodes, blocks of `NODE`), assembled from each segment's
-    `jax.hessian` in its `A` inputs, with the keys' `e` and the fit's pinned `x` pinned.
-    Its Schur complement on the knots is the Hessian of the reduced energy `J*(e)`, so
-    this is the derivative optimistix's `ImplicitAdjoint` gives on the knots' BFGS
-    solve, without differentiating the fit's implicit derivative once more.
+    zero; so `d(x, e) = -H^-1 (dg/dtheta) dtheta`, `H` the joint Hessian of `J` in
+    `(x, e)` (`_node_blocks` of the segments' `hess`, `_segment_derivatives` at `x` and
+    the knots as they are) with the keys' `e` and the fit's pinned `x` pinned: the
+    one the solve steps on. Its Schur complement on the knots is the Hessian of the
+    reduced energy `J*(e) = min_x J`, so this is the derivative optimistix's
+    `ImplicitAdjoint` gave on the first design's BFGS solve of `J*` (to 1e-14), without
+    differentiating the fit's implicit derivative once more (a `jax.grad` through a fit
+    of 2 keys in 2 pieces compiled in 61 s against 146 s there; `lineax.GMRES` for its
+    solve, matrix-free, 260 s).
+
+    `hess` is an input, computed by the caller: a program without derivatives drops it
+    (dead code), and one with them traces `_segment_derivatives` once beside the solve's.
     """
     return inner
 
 
 @_implicit_knots.defjvp
 def _implicit_knots_jvp(pieces, primals, tangents):
-    inner, x, times, keys, v0, v1, mask = primals
-    _, _, dtimes, dkeys, dv0, dv1, _ = tangents
+    inner, x, hess, times, keys, v0, v1, mask = primals
+    _, _, _, dtimes, dkeys, dv0, dv1, _ = tangents
     dtype = x.dtype
-    nodes = unflip(_node_rotations(keys, inner))  # as the fit through them takes them
-    count = nodes.shape[0]
-    is_key = (np.arange(count) % pieces) == 0
-    pinned = jnp.concatenate([mask, jnp.broadcast_to(is_key[:, None], (count, 3))], axis=1)
+    count = x.shape[0]
+    pinned = _pinned_turns(mask, pieces)
     free = (~pinned).astype(dtype)
 
-    h = jnp.diff(_knot_times(times, pieces))
     dh = jnp.diff(_knot_times(dtimes, pieces))
-    turns = jnp.zeros((count - 1, 6), dtype)
-    a = jnp.concatenate([x[:-1], x[1:, :6], turns, h[:, None]], axis=1)
-    hess = jax.vmap(jax.hessian(_segment_energy_at))(a, nodes[:-1], nodes[1:])  # (S, A, A)
 
     # the pinned unknowns' tangents: the clamped ends' `x`, the keys' turns
     def fixed(k, w0, w1):
@@ -160,17 +275,8 @@ def _implicit_knots_jvp(pieces, primals, tangents):
 
     parts = [du_in[:-1, :BLOCK], du_in[1:, :6], du_in[:-1, BLOCK:], du_in[1:, BLOCK:]]
     da = jnp.concatenate([*parts, dh[:, None]], axis=1)
-    dga = jnp.einsum("sij,sj->si", hess, da)
-    dg = jnp.zeros((count, NODE), dtype).at[:-1].add(dga[:, _LEFT])
-    dg = dg.at[1:, _AT_RIGHT].add(dga[:, _RIGHT])
-    dg = free * dg - du_in
-
-    # the joint Hessian's blocks, the pinned unknowns decoupled with unit curvature
-    place = jnp.zeros((A, NODE), dtype).at[_RIGHT, _AT_RIGHT].set(1.0)
-    hll = hess[:, _LEFT][:, :, _LEFT]
-    hlr = hess[:, _LEFT] @ place  # (S, NODE, NODE)
-    hrr = place.T @ hess @ place
-    du = -block_thomas(*_pinned_blocks(hll, hlr, hrr, free, pinned), dg)
+    dg = free * _node_sums(jnp.einsum("sij,sj->si", hess, da), count) - du_in
+    du = -block_thomas(*_node_blocks(hess, free, pinned), dg)
 
     # the knots' turns `eps`, as tangents of their rotations: `dn = n (0, eps / 2)`
     eps = du[:-1, BLOCK:].reshape(inner.shape[0], pieces, 3)[:, 1:]
@@ -180,52 +286,46 @@ def _implicit_knots_jvp(pieces, primals, tangents):
 
 def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     """The fit of checked, unflipped inputs with `pieces` pieces per key interval; its
-    result reported, never raised (the knots' solve's where it failed, else the
-    fit's). `masks`: the pinned unknowns (`_minimal._end_mask`) of the fit through the
-    keys and of the one through keys and knots. `stats["num_knot_steps"]`: the knots'
-    BFGS steps, `stats["knots_solved"]` whether that solve converged."""
+    result reported, never raised. `masks`: the pinned unknowns (`_minimal._end_mask`)
+    of the fit through the keys and of the one through keys and knots. `solver` solves
+    the two fits the joint solve starts from; `max_steps` limits each solve. `stats`:
+    the joint solve's, with `num_start_steps`, the steps of the fit through keys and
+    knots it starts from."""
     n = keys.shape[0]
-    plain = _solved(times, keys, masks[0], v0, v1, solver, max_steps)
     t_all = _knot_times(times, pieces)
-    inner = t_all[:-1].reshape(n - 1, pieces)[:, 1:]
-    bases = jax.lax.stop_gradient(plain(inner))  # (n-1, m-1, 4)
     mask = masks[1]
 
-    # The knots' unknowns scaled to their pieces' lengths `h`: the Hessian of `J*` in
-    # one knot's `e` is ~25 / h^3 (measured: its diagonal times `h^3` was 18-32 on walks
-    # at 90 and 150 degrees), so `e = h^1.5 y / 5` makes it ~ the identity, BFGS's
-    # first guess (its condition number at the optimum 4.3 and 139 against 42 and 2300
-    # in `e`; BFGS took 12 and 102 steps against 118 and 513).
-    h = jax.lax.stop_gradient(jnp.diff(times) / pieces)
-    scale = (h**1.5 / 5.0)[:, None, None]
+    # On stopped values (the fit's derivative not traced: a gradient's program would
+    # compile it); derivatives come from `_implicit_knots` and the fit's `_implicit`.
+    # The nodes are the one-chart fit's rotations at the knots' times, as that curve
+    # runs (not unflipped: where it turns past 180 degrees within a piece, the start
+    # keeps its path).
+    t, at, k, w0, w1 = jax.lax.stop_gradient((times, t_all, keys, v0, v1))
+    plain = _solved(t, k, masks[0], w0, w1, solver, max_steps)
+    nodes = _node_rotations(k, plain(at[:-1].reshape(n - 1, pieces)[:, 1:]))
+    start = _Problem(at, nodes, mask, _fixed_unknowns(nodes, mask, w0, w1))
+    x0 = start.effective(_warm_start(start))
+    x0, _, start_stats = _solve_members(start, x0, solver, max_steps)
 
-    def curve_at(y, args):
-        times, keys, v0, v1, bases = args
-        knots = _knots(keys, bases, scale * y)
-        return _solved(_knot_times(times, pieces), knots, mask, v0, v1, solver, max_steps)
+    zeros = jnp.zeros((nodes.shape[0], 3), x0.dtype)
+    fixed = jnp.concatenate([start.fixed, zeros], axis=1)
+    joint = _Joint(nodes, jnp.diff(at), _pinned_turns(mask, pieces), fixed, _joint_scale(at))
+    y0 = jnp.concatenate([x0, zeros], axis=1) / joint.scale
+    solver = _joint_solver(x0.dtype)
+    sol = optx.minimise(
+        _joint_energy, solver, y0, joint, has_aux=True, max_steps=max_steps, throw=False
+    )
+    u = joint.unknowns(sol.value)
+    knots = _mul(nodes, _exp_pure(0.5 * u[:, BLOCK:]))
+    x = u[:, :BLOCK]
 
-    def objective(y, args):
-        return _segment_energy(curve_at(y, args), QUAD_ORDER)
-
-    # Solved on values only; derivatives come from `_implicit_knots` (the implicit
-    # function theorem in keys' and knots' unknowns together). optimistix's
-    # `ImplicitAdjoint` on this solve, the first design, gave the same derivatives (to
-    # 1e-14) but differentiated the fit's own implicit derivative once more: a
-    # `jax.grad` through the fit of 2 keys in 2 pieces compiled in 146 s against 61 s
-    # (the value alone 26-28 s; `lineax.GMRES` for its solve, matrix-free, 260 s).
-    args = jax.lax.stop_gradient((times, keys, v0, v1, bases))
-    y0 = jnp.zeros(bases.shape[:-1] + (3,), keys.dtype)
-    knot_solver = _knot_solver(keys.dtype)
-    sol = optx.minimise(objective, knot_solver, y0, args, max_steps=KNOT_STEPS, throw=False)
-    inner = _mul(bases, _exp_pure(0.5 * scale * jax.lax.stop_gradient(sol.value)))
-    at, k, w0, w1 = jax.lax.stop_gradient((t_all, keys, v0, v1))
-    solved, x = _solution(at, _node_rotations(k, inner), mask, w0, w1, solver, max_steps)
-    # that solve's curve again, from its unknowns, now carrying the derivatives through
-    # the knots (`_implicit_knots`) and through the fit (`_implicit`)
-    inner = _implicit_knots(pieces, inner, jax.lax.stop_gradient(x), times, keys, v0, v1, mask)
-    problem = _problem_of(t_all, _node_rotations(keys, inner), mask, v0, v1)
-    curve = _curve_of(problem, x, solved.result, solved.stats)[0]
-    failed = sol.result != optx.RESULTS.successful
-    result = optx.RESULTS.where(failed, sol.result, curve.result)
-    stats = dict(curve.stats, num_knot_steps=sol.stats["num_steps"], knots_solved=~failed)
-    return eqx.tree_at(lambda c: (c.result, c.stats), curve, (result, stats))
+    # the curve of the joint solution, carrying the derivatives through the knots
+    # (`_implicit_knots`) and through the fit (`_implicit`)
+    inner = knots[:-1].reshape(n - 1, pieces, 4)[:, 1:]
+    hess = _segment_derivatives(jnp.concatenate([x, zeros], 1), knots, joint.h)[2]
+    inner = _implicit_knots(pieces, inner, x, hess, times, keys, v0, v1, mask)
+    nodes = _node_rotations(keys, inner)
+    problem = _Problem(t_all, nodes, mask, _fixed_unknowns(nodes, mask, v0, v1))
+    stats = dict(sol.stats, num_start_steps=start_stats["num_steps"])
+    curve: MinimalAcceleration = _curve_of(problem, x, sol.result, stats)[0]
+    return curve
