@@ -350,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         metavar="M",
         help="minimal only: M pieces per key interval at free knots, for keys the curve "
-        "spins around between (4 reaches the optimum there; ~5-35x the time; default 1)",
+        "spins around between (4 reaches the optimum there; ~5-30x the time; default 1)",
     )
     fit.add_argument("--out", metavar="FILE", help="samples CSV (default: <input>_fit.csv)")
     fit.add_argument("--plot", metavar="FILE", help="PNG plot (default: <input>_fit.png)")

@@ -1502,10 +1502,10 @@ def fit_minimal_acceleration(
       interval stops far above the optimum (README: Status). The curve's `times` and
       `keys` then hold the knots too (every `m`-th row a key). The fit's unknowns and
       the knots' rotations are solved together by damped Newton steps on their
-      block-tridiagonal Hessian (`_pieces`: O(n) per step, 2-18 steps from the fit
+      block-tridiagonal Hessian (`_pieces`: O(n) per step, 2-15 steps from the fit
       through keys and knots), started by two fits (`solver`, `max_steps`, which also
-      limits the joint solve): with 4 pieces 5-16 times the time of the default on 6
-      keys, 16 at 100 and 34 at 1000; a first call takes ~35 s, and a gradient through
+      limits the joint solve): with 4 pieces 5-10 times the time of the default on 6
+      keys, 16 at 100 and 32 at 1000; a first call takes ~35 s, and a gradient through
       it 72 s to compile (no threads or windows, as the default has).
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no

@@ -23,13 +23,15 @@ per segment does not follow it (the plain fit stops 30-93% above the optimum the
 The solve: damped Newton (`BlockNewton`) on `x` and `e` together. Each segment's energy
 depends on its two nodes' unknowns alone, so the joint Hessian is block tridiagonal in
 the nodes (blocks of `NODE = 18`), assembled from each segment's Hessian in its `A = 28`
-inputs (`jax.hessian`, forward over reverse mode), and each step is one block Thomas
-solve: O(n) time and memory. It starts from the fit through the keys and the one-chart
-fit's rotations at the knots (`e = 0`). Measured against the first design, BFGS
+inputs (in closed form: `_segment_derivatives`), and each step is one block Thomas
+solve: O(n) time and memory. It starts from the fit through the keys and knots at the
+one-chart fit's rotations there (`e = 0`). Measured against the first design, BFGS
 (`optimistix.BFGS`) on the reduced energy `J*(e) = min_x J` with its gradient from the
-fit's implicit derivative (variable projection, Golub & Pereyra 1973), on walks of 6 keys
-with 4 pieces: 2-14 Newton steps against 23-95 BFGS steps, `J` equal to 1e-14; BFGS also
-kept a dense inverse Hessian of the knots' `3 (m-1)(n-1)` turns (~650 MB at 1000 keys).
+fit's implicit derivative (variable projection, Golub & Pereyra 1973), with 4 pieces:
+2-3 Newton steps where one chart is accurate and 13-15 where the optimum spins around,
+against 11-100 BFGS steps (6 keys: 10-38 ms against 36-340 ms), `J` equal to 1e-14; BFGS
+also kept a dense inverse Hessian of the knots' `3 (m-1)(n-1)` turns (~650 MB at 1000
+keys).
 
 Derivatives with respect to the keys, times and end velocities: the implicit function
 theorem in the keys' and knots' unknowns together (`_implicit_knots`), with the same
@@ -215,8 +217,9 @@ def _joint_scale(t_all: Array) -> Array:
 
 
 def _joint_energy(y: Array, joint: _Joint):
-    """`BlockNewton`'s objective `T^3 J / 2` with its gradient and block Hessian in `y`."""
-    weight = 0.5 * jnp.mean(joint.h) ** 3
+    """`BlockNewton`'s objective `T^3 J / 2` with its gradient and block Hessian in `y`
+    (`T^3` times the segments' `E = J_s / 2`, as `_Problem.scaled_objective`)."""
+    weight = jnp.mean(joint.h) ** 3
     value, grad, hess = _segment_derivatives(joint.unknowns(y), joint.nodes, joint.h)
     free = joint.scale * (~joint.pinned).astype(y.dtype)
     g = weight * free * _node_sums(grad, y.shape[0])
