@@ -431,13 +431,11 @@ def bench_pieces(rounds: int = 5):
             "one": lambda t=t, k=k: qs.fit_minimal_acceleration(t, k),
             "four": lambda t=t, k=k: qs.fit_minimal_acceleration(t, k, pieces=4),
         }
-        timed = {name: [] for name in fits}
-        for _ in range(rounds):
-            for name, fn in fits.items():
-                jax.block_until_ready(fn().coefficients)
-                start = time.perf_counter()
-                jax.block_until_ready(fn().coefficients)
-                timed[name].append(time.perf_counter() - start)
+        timed = {
+            name: lambda fn=fn: jax.block_until_ready(fn().coefficients)
+            for name, fn in fits.items()
+        }
+        medians, _ = interleaved_times(timed, rounds, block=2)
         one, four = fits["one"](), fits["four"]()
         j1, j4 = float(qs.energy(one, order=32)), float(qs.energy(four, order=32))
         rows.append(
@@ -448,8 +446,8 @@ def bench_pieces(rounds: int = 5):
                 "J_one": j1,
                 "J_four": j4,
                 "excess": (j1 - j4) / j4,
-                "one_ms": 1e3 * statistics.median(timed["one"]),
-                "four_ms": 1e3 * statistics.median(timed["four"]),
+                "one_ms": 1e3 * medians["one"],
+                "four_ms": 1e3 * medians["four"],
                 "newton_steps": int(four.stats["num_steps"]),
                 **({} if rows else {"first_call_s": first}),
             }
@@ -667,7 +665,7 @@ def markdown(results) -> str:
         )
         for r in pc:
             out.append(
-                f"| {r.get('n', 6)} | {r['step_deg']} deg | "
+                f"| {r['n']} | {r['step_deg']} deg | "
                 f"{'long interval' if r['long_interval'] else 'uneven'} | "
                 f"{r['J_one']:.6f} | {r['J_four']:.6f} | {r['excess']:.1e} | "
                 f"{r['one_ms']:.1f} | {r['four_ms']:.0f} | {r['newton_steps']} |"

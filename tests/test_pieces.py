@@ -9,7 +9,6 @@ import pytest
 
 import quatjax as qj
 from quatjax import splines as qs
-from quatjax.splines import _minimal as m
 from quatjax.splines import _pieces as pc
 
 from .test_riemannian_cubic import _start, clamped_ends, riemannian_cubic
@@ -201,11 +200,8 @@ def test_joint_derivatives_equal_automatic_differentiation():
     nodes = qj.normalize(jnp.asarray(rng.normal(size=(count + 1, 4))))
     h = jnp.asarray(rng.uniform(0.4, 1.6, count))
     value, grad, hess = jax.jit(pc._segment_derivatives)(u, nodes, h)
-    a = jnp.concatenate(
-        [u[:-1, : m.BLOCK], u[1:, :6], u[:-1, m.BLOCK :], u[1:, m.BLOCK :], h[:, None]], axis=1
-    )
     energy = pc._segment_energy_at
-    args = (a, nodes[:-1], nodes[1:])
+    args = (pc._segment_inputs_at(u, h), nodes[:-1], nodes[1:])
     np.testing.assert_allclose(value, jax.vmap(energy)(*args), rtol=1e-13)
     ref_grad = jax.vmap(jax.grad(energy))(*args)
     ref_hess = jax.vmap(jax.hessian(energy))(*args)

@@ -2064,7 +2064,14 @@ def _(axis_size, in_batched, tree):
 @eqx.filter_jit
 def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceleration:
     """The fit of checked inputs; its result reported, never raised."""
-    return _solution(times, keys, mask, v0, v1, solver, max_steps)[0]
+    problem = _problem_of(times, keys, mask, v0, v1)
+    y0 = problem.effective(_warm_start(problem))
+
+    # Solve on values only; derivatives come from `_implicit` (the implicit function
+    # theorem with the banded Hessian), whatever the solver.
+    frozen = jax.lax.stop_gradient(problem)
+    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps)
+    return _curve_of(problem, x, result, stats)
 
 
 def _fixed_unknowns(keys: Array, mask: Array, v0: Array, v1: Array) -> Array:
@@ -2077,30 +2084,18 @@ def _fixed_unknowns(keys: Array, mask: Array, v0: Array, v1: Array) -> Array:
     return jnp.where(mask, fixed, 0.0)
 
 
-def _solution(times, keys, mask, v0, v1, solver, max_steps: int):
-    """`_solved`'s curve and the unknowns `x` `(n, BLOCK)` it was built from."""
-    problem = _problem_of(times, keys, mask, v0, v1)
-    y0 = problem.effective(_warm_start(problem))
-
-    # Solve on values only; derivatives come from `_implicit` (the implicit function
-    # theorem with the banded Hessian), whatever the solver.
-    frozen = jax.lax.stop_gradient(problem)
-    x, result, stats = _solve_members(frozen, jax.lax.stop_gradient(y0), solver, max_steps)
-    return _curve_of(problem, x, result, stats)
-
-
 def _problem_of(times, keys, mask, v0, v1) -> _Problem:
     """The fit's problem: the keys unflipped, the clamped ends' unknowns pinned."""
     keys = unflip(keys)
     return _Problem(times, keys, mask, _fixed_unknowns(keys, mask, v0, v1))
 
 
-def _curve_of(problem: _Problem, x: Array, result, stats) -> tuple[MinimalAcceleration, Array]:
-    """The curve of `problem`'s solution `x`, carrying its implicit derivative, and `x`."""
+def _curve_of(problem: _Problem, x: Array, result, stats) -> MinimalAcceleration:
+    """The curve of `problem`'s solution `x`, carrying its implicit derivative."""
     times, keys = problem.times, problem.keys
     x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
     x = problem.effective(x)
-    curve = MinimalAcceleration(
+    return MinimalAcceleration(
         times,
         keys,
         _mul(keys[:-1], _exp_rv(0.5 * problem.deltas)),
@@ -2110,7 +2105,6 @@ def _curve_of(problem: _Problem, x: Array, result, stats) -> tuple[MinimalAccele
         result,
         stats,
     )
-    return curve, x
 
 
 def _warm_start(problem: _Problem) -> Array:

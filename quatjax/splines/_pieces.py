@@ -56,7 +56,6 @@ from ._classic import _rel_log
 from ._minimal import (
     BLOCK,
     QUAD_ORDER,
-    MinimalAcceleration,
     _curve_of,
     _fixed_unknowns,
     _one_segment,
@@ -108,6 +107,15 @@ def _step_between(turns: Array, left: Array, right: Array) -> Array:
     return 2.0 * _rel_log(*turned)
 
 
+def _segment_inputs_at(u: Array, h: Array) -> Array:
+    """The segments' inputs `(N-1, A)` from the nodes' joint unknowns `u` `(N, NODE)` (or
+    their tangents) and the pieces' lengths `h` `(N-1,)`: the left node's `x`, the right
+    node's `omega` and `alpha`, the two turns, `h`."""
+    return jnp.concatenate(
+        [u[:-1, :BLOCK], u[1:, :6], u[:-1, BLOCK:], u[1:, BLOCK:], h[:, None]], axis=1
+    )
+
+
 def _segment_energy_at(a: Array, left: Array, right: Array) -> Array:
     """One segment's `E = |res|^2 / 2` at its inputs `a` `(A,)`, its nodes' rotations
     `left`, `right` turned (`_step_between`): the definition that `_segment_derivatives`
@@ -135,12 +143,13 @@ def _segment_derivatives(u: Array, nodes: Array, h: Array):
     inputs (the first version; the same blocks to rounding, 2e-15): ~0.6-0.8 ms per
     segment there.
     """
-    turns = jnp.concatenate([u[:-1, BLOCK:], u[1:, BLOCK:]], axis=1)  # (S, 6)
+    a = _segment_inputs_at(u, h)
+    turns = a[:, BLOCK + 6 : BLOCK + 12]  # (S, 6)
     left, right = nodes[:-1], nodes[1:]
     delta = jax.vmap(_step_between)(turns, left, right)
     dstep = jax.vmap(jax.jacfwd(_step_between))(turns, left, right)  # (S, 3, 6)
     d2step = jax.vmap(jax.hessian(_step_between))(turns, left, right)  # (S, 3, 6, 6)
-    z = jnp.concatenate([u[:-1, :BLOCK], u[1:, :6], delta, h[:, None]], axis=1)
+    z = jnp.concatenate([a[:, : BLOCK + 6], delta, a[:, -1:]], axis=1)  # as `_segment_energy_at`
     res, g_u = _segment_gradient(z)
     count = h.shape[0]
     # the closed forms along theta's 4 directions; what does not depend on the
@@ -276,8 +285,7 @@ def _implicit_knots_jvp(pieces, primals, tangents):
     de = jnp.zeros((count, 3), dtype).at[::pieces].set(dturn)
     du_in = jnp.where(pinned, jnp.concatenate([dfixed, de], axis=1), 0.0)
 
-    parts = [du_in[:-1, :BLOCK], du_in[1:, :6], du_in[:-1, BLOCK:], du_in[1:, BLOCK:]]
-    da = jnp.concatenate([*parts, dh[:, None]], axis=1)
+    da = _segment_inputs_at(du_in, dh)
     dg = free * _node_sums(jnp.einsum("sij,sj->si", hess, da), count) - du_in
     du = -block_thomas(*_node_blocks(hess, free, pinned), dg)
 
@@ -330,5 +338,4 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     nodes = _node_rotations(keys, inner)
     problem = _Problem(t_all, nodes, mask, _fixed_unknowns(nodes, mask, v0, v1))
     stats = dict(sol.stats, num_start_steps=start_stats["num_steps"])
-    curve: MinimalAcceleration = _curve_of(problem, x, sol.result, stats)[0]
-    return curve
+    return _curve_of(problem, x, sol.result, stats)
