@@ -29,6 +29,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import scipy  # noqa: E402
 from scipy.spatial.transform import Rotation, RotationSpline  # noqa: E402
 
 import quatjax as qj  # noqa: E402
@@ -563,8 +564,22 @@ def sampling_table(rows) -> str:
     return "\n".join(lines)
 
 
+def versions_line(results) -> str:
+    """The versions the saved parts ran with, one clause per distinct set."""
+    groups: dict[str, list[str]] = {}
+    for part, v in results.get("versions", {}).items():
+        label = ", ".join(f"{k} {v[k]}" for k in ("quatjax", "jax", "scipy", "numpy"))
+        groups.setdefault(label, []).append(part)
+    if not groups:
+        return ""
+    clauses = [f"{', '.join(parts)}: {label}" for label, parts in groups.items()]
+    return "Versions (per part): " + "; ".join(clauses) + ".\n"
+
+
 def markdown(results) -> str:
     out = []
+    if results.get("versions"):
+        out.append(versions_line(results))
     out.append(
         "Sampling 10^5 times on a 100-key curve (jitted; SciPy `RotationSpline.__call__`):\n"
     )
@@ -721,8 +736,16 @@ def main() -> None:
             results = json.load(f)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
     results["machine"] = machine + jax.devices()[0].platform
+    # the libraries' versions each part ran with (the ratios move with SciPy's speed)
+    versions = {
+        "quatjax": qj.__version__,
+        "jax": jax.__version__,
+        "scipy": scipy.__version__,
+        "numpy": np.__version__,
+    }
     for name in args.only or parts:
         results[name] = benches[name]()
+        results.setdefault("versions", {})[name] = versions
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(path + ".tmp", "w") as f:
         json.dump(results, f, indent=1)

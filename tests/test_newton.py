@@ -40,12 +40,25 @@ def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
 
 # jitted once per module, so that the parametrised tests share their compilations, with
 # the fit's compiler options (the same results, compiled in ~0.6x the time)
-_alpha_hessian = jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
-_closed_alpha_hessian = jit(m._node_alpha_hessian)
-_alpha_gradient = jit(jax.vmap(jax.grad(lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2))))
+_node_energy = lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2)  # noqa: E731
+_energy_hessian_at_nodes = jit(jax.vmap(jax.hessian(_node_energy)))
+
+
+@jit
+def _closed_node_curvature(y, weight):
+    """`_node_entries` stacked: `(nodes, 9)` and `(nodes, 9, 9)`."""
+    grad, hess = m._node_entries(y, weight)
+    return jnp.stack(grad, axis=-1), jnp.stack([jnp.stack(row, axis=-1) for row in hess], -2)
+
+
+_alpha_gradient = jit(jax.vmap(jax.grad(_node_energy)))
 _closed_alpha_gradient = jit(m._node_alpha_gradient)
 _segment_gradient = jit(m._segment_gradient)
 _segment_hessian = jit(m._segment_hessian, static_argnums=1)
+# the form that vmapped fits take (node curvatures entry by entry)
+_segment_hessian_entries = jit(
+    functools.partial(m._segment_hessian, entries=True), static_argnums=1
+)
 _energy_grad = jit(jax.vmap(jax.grad(_segment_energy_in_unknowns)))
 _energy_hessian = jit(
     jax.vmap(jax.hessian(_segment_energy_in_unknowns), (0, 0, None)), static_argnums=2
@@ -71,23 +84,24 @@ def _random_rotations(seed: int, spread: float, n: int = N_KEYS):
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("scale", [1e-4, 0.3, 0.99, 1.01, 2.5])
-def test_node_alpha_hessian_equals_autodiff(dtype, scale):
-    """The closed form against `jax.hessian`, on both sides of the series threshold."""
+def test_node_curvature_equals_autodiff(dtype, scale):
+    """The closed forms of each node's energy `w |alpha|^2 / 2`, its Hessian entry by entry
+    (`_node_entries`) and its gradient (`_node_alpha_gradient`, with `alpha` itself),
+    against `jax.hessian` and `jax.grad`, on both sides of the series threshold."""
     rng = np.random.default_rng(0)
     y = rng.normal(size=(200, 9))
     r = y[:, 0:3] / np.linalg.norm(y[:, 0:3], axis=-1, keepdims=True)
     y[:, 0:3] = r * scale * rng.uniform(0.9, 1.1, size=(200, 1))  # |r| near `scale`
-    y, lam = jnp.asarray(y, dtype), jnp.asarray(rng.normal(size=(200, 3)), dtype)
-    got = _closed_alpha_hessian(y, lam)
-    ref = _alpha_hessian(y, lam)
-    tol = 2e-13 if dtype == jnp.float64 else 2e-5
-    assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
-    # and the energy's per-node gradient (with alpha itself) against `jax.grad`
+    y = jnp.asarray(y, dtype)
     weight = jnp.asarray(rng.uniform(0.1, 1.0, size=200), dtype)
+    tol = 2e-13 if dtype == jnp.float64 else 2e-5
+    ref_grad, ref_hess = _alpha_gradient(y, weight), _energy_hessian_at_nodes(y, weight)
+    grad, hess = _closed_node_curvature(y, weight)
+    assert float(jnp.max(jnp.abs(hess - ref_hess)) / jnp.max(jnp.abs(ref_hess))) < tol
+    assert float(jnp.max(jnp.abs(grad - ref_grad)) / jnp.max(jnp.abs(ref_grad))) < tol
     alpha, grad = _closed_alpha_gradient(y, weight)
-    ref = _alpha_gradient(y, weight)
     np.testing.assert_allclose(alpha, m._node_alpha(y), rtol=tol, atol=tol)
-    assert float(jnp.max(jnp.abs(grad - ref)) / jnp.max(jnp.abs(ref))) < tol
+    assert float(jnp.max(jnp.abs(grad - ref_grad)) / jnp.max(jnp.abs(ref_grad))) < tol
 
 
 def test_coefficient_table_against_exact_series():
@@ -149,6 +163,10 @@ def test_segment_gradient_and_hessian_equal_autodiff(step):
     # the implicit derivative's term along the other inputs (`_input_tangent`)
     ref_t = _gradient_jvp(z, jnp.concatenate([jnp.zeros_like(u), dtheta], axis=-1))
     assert float(jnp.max(jnp.abs(tangent - ref_t)) / jnp.max(jnp.abs(ref_t))) < 1e-12
+    # the same with the node curvatures entry by entry (`_node_entries`, vmapped fits)
+    hess_e, tangent_e = _segment_hessian_entries(z, m.QUAD_ORDER, dtheta)
+    assert float(jnp.max(jnp.abs(hess_e - ref_h)) / jnp.max(jnp.abs(ref_h))) < 1e-12
+    assert float(jnp.max(jnp.abs(tangent_e - ref_t)) / jnp.max(jnp.abs(ref_t))) < 1e-12
     # the solver's Hessian, at fewer nodes (the same code as the one just checked): close
     hess8 = _segment_hessian(z, m.HESSIAN_ORDER)
     coarse = float(jnp.max(jnp.abs(hess8 - ref_h)) / jnp.max(jnp.abs(ref_h)))
@@ -435,6 +453,35 @@ def test_careful_hessians_take_the_energys_nodes():
         np.testing.assert_allclose(batched[j], ref, rtol=0, atol=atol)
         ref = m._grouped_hessians(z, jnp.array(True))
         np.testing.assert_allclose(unbatched_z[j], ref, rtol=0, atol=atol)
+
+
+def test_hessians_of_many_segments_take_the_entries_and_agree():
+    """From `ENTRY_ROWS` segments on, the grouped Hessians take the node curvatures entry
+    by entry (`_node_entries`), smaller ones the batched products: the same blocks, for
+    both of the careful solver's rules, and a vmapped batch whose members' Hessians run
+    as one list of that many segments fits as each member alone does."""
+    n = 300
+    times, keys = walk(n, 90, seed=4)
+    keys = qs._curve.unflip(jnp.asarray(keys))
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(n, m.BLOCK)))
+    z = m._segment_inputs(x, 2.0 * m._rel_log(keys[:-1], keys[1:]), jnp.diff(jnp.asarray(times)))
+    assert z.shape[0] >= m.ENTRY_ROWS
+    grouped = jit(m._grouped_hessians)
+    for careful, order in ((False, m.GROUP_ORDER), (True, m.QUAD_ORDER)):
+        got, ref = grouped(z, jnp.array(careful)), _segment_hessian(z, order)
+        atol = 1e-13 * float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=atol)
+    # 32 fits of 10 keys: 288 segments at once under vmap, 9 alone
+    members, count = 32, 10
+    assert members * (count - 1) >= m.ENTRY_ROWS > count - 1
+    data = [walk(count, 60, seed=100 + i) for i in range(members)]
+    tb = jnp.asarray(np.stack([d[0] for d in data]))
+    kb = jnp.asarray(np.stack([d[1] for d in data]))
+    batched = jit(jax.vmap(lambda t, k: qs.fit_minimal_acceleration(t, k).coefficients))(tb, kb)
+    for i in (0, 17, 31):
+        alone = qs.fit_minimal_acceleration(tb[i], kb[i]).coefficients
+        np.testing.assert_allclose(batched[i], alone, rtol=0, atol=1e-10)
 
 
 def test_careful_hessians_under_vmap():

@@ -366,11 +366,16 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     the energy's gradient took 2.7 (29) ms against 3.6 (39) with the Jacobian, and
     ~4.1 (54) with this product written on `(..., 3)` arrays (alternating runs).
     """
+    one = (1.0 + weight) / (1.0 + weight)
+
+    def keep(t):
+        return jax.tree_util.tree_map(lambda x: x / one, t)
+
     r = [y[..., k] for k in range(0, 3)]
     v = [y[..., k] for k in range(3, 6)]
     acc = [y[..., k] for k in range(6, 9)]
     s = _dot3(r, r)
-    a, b, a1, b1, a2, b2 = coefficient_table(s, 6)
+    a, b, a1, b1, a2, b2 = keep(coefficient_table(s, 6))
     # alpha = J_r(r) r'' + 2 (r . r') (-a' x + b' r x x) + b r' x x, x = r x r' (`body_rates`)
     x = _cross3(r, v)
     rx = _cross3(r, x)
@@ -382,13 +387,14 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
         acc[k] - a * ddx[k] + b * rddx[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
         for k in range(3)
     ]
-    lam = [weight * c for c in alpha]
+    lam = keep([weight * c for c in alpha])
     lxr = _cross3(lam, r)
     ll, qq, vv = _dot3(lam, r), _dot3(r, acc), _dot3(v, v)
     ta, tv, lv, la = _dot3(acc, lxr), _dot3(v, lxr), _dot3(lam, v), _dot3(lam, acc)
     c3 = 2.0 * b1 * s + b
     f_s, f_l, f_p = _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv)
     f_tv, f_q, f_a = -2.0 * a1 * pp, b * ll, 1.0 - b * s
+    f_s, f_l, f_p, f_tv, f_q, f_a, lxr = keep((f_s, f_l, f_p, f_tv, f_q, f_a, lxr))
     axl, vxl = _cross3(acc, lam), _cross3(v, lam)
     grad = [
         2.0 * f_s * r[k] + f_l * lam[k] + f_p * v[k] + f_q * acc[k] - a * axl[k] + f_tv * vxl[k]
@@ -468,6 +474,36 @@ def _segment_jacobian(z: Array) -> Array:
     return jac.reshape(z.shape[0], -1, z.shape[-1])
 
 
+def _feature_curvature(coef: tuple, features: tuple, zero) -> tuple[Any, Any, list]:
+    """`(dF/ds, dF/dP, d2F/du2)` of the invariant form `F = lam . alpha` of
+    `_node_alpha_hessian`, from the coefficients `(a, b, a', b', a'', b'', a''', b''')`
+    at `s` and the features `(s, L, P, Q, V, T_A, T_v, lam_A, lam_v)`; `d2F/du2` as
+    rows of 9 (the features in `_node_alpha_hessian`'s order), `zero` at its
+    structural zeros (an array, or `None` for `_node_entries`' sums)."""
+    a, b, a1, b1, a2, b2, a3, b3 = coef
+    s, ll, pp, qq, vv, ta, tv, la, lv = features
+    c1s, c1ss = -(b1 * s + b), -(b2 * s + 2.0 * b1)  # c1 = 1 - b s
+    c3, c3s, c3ss = 2.0 * b1 * s + b, 2.0 * b2 * s + 3.0 * b1, 2.0 * b3 * s + 5.0 * b2
+    f_s, _, f_p = _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv)
+    f_ss = c1ss * la - a2 * ta + b2 * ll * qq - 2.0 * a3 * pp * tv + 2.0 * b3 * ll * pp * pp
+    f_ss = f_ss - c3ss * pp * lv + b2 * ll * vv
+    f_sl = b1 * qq + 2.0 * b2 * pp * pp + b1 * vv
+    f_sp = -2.0 * a2 * tv + 4.0 * b2 * ll * pp - c3s * lv
+    z = zero
+    rows = [
+        [f_ss, f_sl, f_sp, b1 * ll, -a1, -2.0 * a2 * pp, c1s, -c3s * pp, b1 * ll],
+        [f_sl, z, 4.0 * b1 * pp, b, z, z, z, z, b],
+        [f_sp, 4.0 * b1 * pp, 4.0 * b1 * ll, z, z, -2.0 * a1, z, -c3, z],
+        [b1 * ll, b, z, z, z, z, z, z, z],
+        [-a1, z, z, z, z, z, z, z, z],
+        [-2.0 * a2 * pp, z, -2.0 * a1, z, z, z, z, z, z],
+        [c1s, z, z, z, z, z, z, z, z],
+        [-c3s * pp, z, -c3, z, z, z, z, z, z],
+        [b1 * ll, b, z, z, z, z, z, z, z],
+    ]
+    return f_s, f_p, rows
+
+
 def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     """`d2 (lam . alpha) / d (r, r', r'')^2` `(..., 9, 9)` of `_node_alpha` at `y`, closed form.
 
@@ -502,25 +538,9 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     lxr = jnp.cross(lam, r)
     ll, pp, qq, vv = dot(lam, r), dot(r, v), dot(r, acc), dot(v, v)
     ta, tv, la, lv = dot(acc, lxr), dot(v, lxr), dot(lam, acc), dot(lam, v)
-    c1s, c1ss = -(b1 * s + b), -(b2 * s + 2.0 * b1)  # c1 = 1 - b s
-    c3, c3s, c3ss = 2.0 * b1 * s + b, 2.0 * b2 * s + 3.0 * b1, 2.0 * b3 * s + 5.0 * b2
-    f_s, _, f_p = _invariant_slopes(s, b, a1, b1, a2, b2, ll, pp, qq, vv, ta, tv, la, lv)
-    f_ss = c1ss * la - a2 * ta + b2 * ll * qq - 2.0 * a3 * pp * tv + 2.0 * b3 * ll * pp * pp
-    f_ss = f_ss - c3ss * pp * lv + b2 * ll * vv
-    f_sl = b1 * qq + 2.0 * b2 * pp * pp + b1 * vv
-    f_sp = -2.0 * a2 * tv + 4.0 * b2 * ll * pp - c3s * lv
-    z = jnp.zeros_like(s)
-    rows = [  # d2F / du2, features in the order above
-        [f_ss, f_sl, f_sp, b1 * ll, -a1, -2.0 * a2 * pp, c1s, -c3s * pp, b1 * ll],
-        [f_sl, z, 4.0 * b1 * pp, b, z, z, z, z, b],
-        [f_sp, 4.0 * b1 * pp, 4.0 * b1 * ll, z, z, -2.0 * a1, z, -c3, z],
-        [b1 * ll, b, z, z, z, z, z, z, z],
-        [-a1, z, z, z, z, z, z, z, z],
-        [-2.0 * a2 * pp, z, -2.0 * a1, z, z, z, z, z, z],
-        [c1s, z, z, z, z, z, z, z, z],
-        [-c3s * pp, z, -c3, z, z, z, z, z, z],
-        [b1 * ll, b, z, z, z, z, z, z, z],
-    ]
+    coef = (a, b, a1, b1, a2, b2, a3, b3)
+    features = (s, ll, pp, qq, vv, ta, tv, la, lv)
+    f_s, f_p, rows = _feature_curvature(coef, features, jnp.zeros_like(s))
     f2 = jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
     o = jnp.zeros_like(r)
     grads = [  # du / d(r, r', r'')
@@ -547,6 +567,161 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     w = w.at[..., 0:3, 0:3].add(e(2.0 * f_s)).at[..., 3:6, 3:6].add(e(2.0 * b * ll))
     w = w.at[..., 0:3, 3:6].add(rv).at[..., 3:6, 0:3].add(jnp.swapaxes(rv, -1, -2))
     return w.at[..., 0:3, 6:9].add(ra).at[..., 6:9, 0:3].add(jnp.swapaxes(ra, -1, -2))
+
+
+def _terms(*terms):
+    """The sum of the terms that are not `None` (structural zeros), or `None`."""
+    terms = [t for t in terms if t is not None]
+    return functools.reduce(lambda p, q: p + q, terms) if terms else None
+
+
+def _times(c, v):
+    """`c v`, `None` (a structural zero) where either is."""
+    return None if c is None or v is None else c * v
+
+
+def _skew_rows(w: list) -> list:
+    """`[w]x` as rows of components, `None` on its zero diagonal."""
+    return [[None, -w[2], w[1]], [w[2], None, -w[0]], [-w[1], w[0], None]]
+
+
+def _node_entries(y: Array, weight: Array) -> tuple[list, list]:
+    """`dE / dy` and `d2E / dy2` of each node's energy `E = weight |alpha(y)|^2 / 2`,
+    `alpha` the body angular acceleration of `_node_alpha` at `y = (r, r', r'')`
+    `(..., 9)`, `weight` `(...)` (`s_g^2 = h w_g`), entry by entry: a list of 9 and a
+    nested list of 9 x 9 arrays (symmetric: one array at `(p, q)` and `(q, p)`), each
+    of the nodes flattened, `(prod(...),)`.
+
+    The Hessian is `weight A^T A + W` with `A = d alpha / dy` (the closed form of
+    `_node_alpha_jacobian`) and `W = d2 (lam . alpha) / dy2`, `lam = weight alpha`.
+    With `F = lam . alpha` written in its nine features `u` (`_node_alpha_hessian`),
+    `W = G^T (d2F/du2) G + sum_i (dF/du_i) d2u_i`, `G = du/dy`: the same terms, here
+    summed entry by entry (equal to `jax.hessian` to 3e-14, relative; `tests/test_newton.py`).
+
+    Written per component on the nodes as one flat axis, the structural zeros of `A`,
+    `G` and `d2F/du2` skipped, and the symmetric half computed once: on 1007 segments
+    x 7 nodes (one core, medians of alternating runs) 5.3 against 10.5 ms for the
+    same on `(..., 3)` and `(..., 9, 9)` arrays of shape `(segments, nodes, ...)`
+    (`A` stacked, `A^T A` and `G^T (d2F/du2) G` as batched products), equal to 7e-16;
+    per component but on the `(segments, nodes)` shape, 14.6 ms: XLA vectorises
+    along the last axis, here 7 long. (Earlier, per component on that shape: 2.5-2.8x
+    faster alone than the batched products, but fits compiled 1-3 s slower and ran
+    no faster at 1000 keys; and as `sum_i g_i h_i^T` on `(..., 3)` parts, 17-23
+    against 13-17 ms per 1024 segments in `_segment_hessian`, where XLA fused it into
+    the basis product's transposing copy.)
+    """
+    y, weight = y.reshape(-1, 9), weight.reshape(-1)
+    # `keep` divides by a one that XLA cannot fold (`(1 + w) / (1 + w)`, exactly 1 for
+    # the finite weights here): XLA's CPU fusion copies a cheap producer into each of
+    # its consumers but not a division, so the factors shared by many entries (the
+    # inputs, the coefficients, the features, the rows of `A`, `lam`, the products
+    # `(d2F/du2) G`) are computed once and stored. On 1007 segments x 7 nodes without
+    # it: 24.7k fused instructions against 8.4k, the Hessian compiled in 3.3 against
+    # 2.0 s and ran 10.4 against 8.5 ms (one core); with only the coefficients and
+    # rows kept, 2.4 s and 9.0 ms.
+    one = (1.0 + weight) / (1.0 + weight)
+
+    def keep(t):
+        return jax.tree_util.tree_map(lambda x: x / one, t)
+
+    r = keep([y[:, k] for k in range(0, 3)])
+    v = keep([y[:, k] for k in range(3, 6)])
+    acc = keep([y[:, k] for k in range(6, 9)])
+    s = _dot3(r, r)
+    a, b, a1, b1, a2, b2, a3, b3 = keep(coefficient_table(s, 8))
+    x, rxa = _cross3(r, v), _cross3(r, acc)
+    rx = _cross3(r, x)
+    pp, qq, vv = keep((_dot3(r, v), _dot3(r, acc), _dot3(v, v)))
+    x, rxa, rx = keep((x, rxa, rx))
+    # alpha = J_r(r) r'' + 2 (r . r') (-a' x + b' r x x) + b r' x x, x = r x r'
+    vx, rrxa = _cross3(v, x), _cross3(r, rxa)
+    alpha = [
+        acc[k] - a * rxa[k] + b * rrxa[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
+        for k in range(3)
+    ]
+    # A = d alpha / d (r, r', r'') by rows (`_node_alpha_jacobian`): with K = [r]x,
+    # K^2 = r r^T - s I, d alpha / d r'' = I - a K + b K^2, d alpha / d r' = 2 q r^T
+    # + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x) (q = -a' x + b' r x x), and row k
+    # of d alpha / d r = 2 F_s r + F_L e_k + F_P r' + b r_k r'' + a [r'']x + 2 a' p [r']x
+    # (the invariant form's slopes with lam = e_k)
+    eye = [[1.0 if i == j else None for j in range(3)] for i in range(3)]
+    kr, kv, kx, ka = _skew_rows(r), _skew_rows(v), _skew_rows(x), _skew_rows(acc)
+    kk = [[r[i] * r[j] - (s if i == j else 0.0) for j in range(3)] for i in range(3)]
+    q = [-a1 * x[k] + b1 * rx[k] for k in range(3)]
+    slopes = [
+        _invariant_slopes(s, b, a1, b1, a2, b2, r[k], pp, qq, vv, rxa[k], x[k], acc[k], v[k])
+        for k in range(3)
+    ]
+    rows = []
+    for i in range(3):
+        f_s, f_l, f_p = slopes[i]
+        d_r = [
+            _terms(
+                2.0 * f_s * r[j],
+                f_l if i == j else None,
+                f_p * v[j],
+                b * r[i] * acc[j],
+                _times(a, ka[i][j]),
+                _times(2.0 * a1 * pp, kv[i][j]),
+            )
+            for j in range(3)
+        ]
+        vk = [_terms(*[_times(kv[i][m], kr[m][j]) for m in range(3)]) for j in range(3)]
+        d_v = [
+            _terms(
+                2.0 * q[i] * r[j],
+                2.0 * pp * _terms(_times(-a1, kr[i][j]), b1 * kk[i][j]),
+                _times(b, _terms(vk[j], _times(-1.0, kx[i][j]))),
+            )
+            for j in range(3)
+        ]
+        d_a = [_terms(eye[i][j], _times(-a, kr[i][j]), b * kk[i][j]) for j in range(3)]
+        rows.append(d_r + d_v + d_a)
+    rows = keep(rows)
+    lam = keep([weight * c for c in alpha])
+    grad = [_terms(*[_times(rows[k][j], lam[k]) for k in range(3)]) for j in range(9)]
+
+    # W = G^T (d2F/du2) G + the features' own curvature
+    lxr = _cross3(lam, r)
+    ll = _dot3(lam, r)
+    ta, tv, la, lv = _dot3(acc, lxr), _dot3(v, lxr), _dot3(lam, acc), _dot3(lam, v)
+    lxr, ll, ta, tv, la, lv = keep((lxr, ll, ta, tv, la, lv))
+    coef = (a, b, a1, b1, a2, b2, a3, b3)
+    f_s, f_p, f2 = _feature_curvature(coef, (s, ll, pp, qq, vv, ta, tv, la, lv), None)
+    o = [None] * 3
+    g = [  # du / d (r, r', r'')
+        [2.0 * c for c in r] + o + o,
+        lam + o + o,
+        v + r + o,
+        acc + o + r,
+        _cross3(acc, lam) + o + lxr,
+        _cross3(v, lam) + lxr + o,
+        o + o + lam,
+        o + lam + o,
+        o + [2.0 * c for c in v] + o,
+    ]
+    f2g = [
+        [_terms(*[_times(f2[i][j], g[j][c]) for j in range(9)]) for c in range(9)] for i in range(9)
+    ]
+    f2g = keep(f2g)
+    # d2 (lam . (r x w)) / dr dw = [lam]x^T, entry (i, j) = [lam]x[j][i]
+    kl = _skew_rows(lam)
+    own = {}
+    for i in range(3):
+        own[i, i] = 2.0 * f_s
+        own[3 + i, 3 + i] = 2.0 * b * ll
+        for j in range(3):
+            own[i, 3 + j] = _terms(f_p if i == j else None, _times(-2.0 * a1 * pp, kl[j][i]))
+            own[i, 6 + j] = _terms(b * ll if i == j else None, _times(-a, kl[j][i]))
+    zero = jnp.zeros_like(s)
+    hess = [[zero] * 9 for _ in range(9)]
+    for p in range(9):
+        for c in range(p, 9):
+            gn = _terms(*[_times(rows[k][p], rows[k][c]) for k in range(3)])
+            w = _terms(*[_times(g[i][p], f2g[i][c]) for i in range(9)])
+            entry = _terms(_times(weight, gn), w, own.get((p, c)))
+            hess[p][c] = hess[c][p] = zero if entry is None else entry
+    return [zero if e is None else e for e in grad], hess
 
 
 def _velocity_terms(r: Array, v: Array) -> tuple[Array, tuple[Array, ...]]:
@@ -729,7 +904,12 @@ def _hessian_rules() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _segment_hessian(
-    z: Array, order: int = QUAD_ORDER, dtheta: Array | None = None, rule=None, steps=False
+    z: Array,
+    order: int = QUAD_ORDER,
+    dtheta: Array | None = None,
+    rule=None,
+    steps: bool = False,
+    entries: bool = False,
 ) -> Array | tuple[Array, ...]:
     """The Hessian `(S, SEGMENT, SEGMENT)` of each segment's energy `E = |res|^2 / 2` in
     its `SEGMENT` unknowns (`z[:, :SEGMENT]`), with the energy's quadrature at `order` nodes; with
@@ -776,26 +956,56 @@ def _segment_hessian(
     dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
     data = _hermite_data(z, rdot, rddot)
     scale, y = _node_values(z, basis, data)
-    ys = y.reshape(s_count, order, 9)
-    alpha = _node_alpha(ys)  # (S, g, 3)
-    jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
     sw2 = hh * weights[None, :]  # s_g^2
-    lam = sw2[..., None] * alpha  # dE / d alpha_g
-    grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
-    curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
-    curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
+    if entries:  # dE / d y_g and d2E / d y_g^2 per node, entry by entry
+        grad_y, curv = _node_entries(y.reshape(s_count, order, 9), sw2)
+        grad_y = jnp.stack(grad_y, axis=-1).reshape(y.shape)
+    else:
+        ys = y.reshape(s_count, order, 9)
+        alpha = _node_alpha(ys)  # (S, g, 3)
+        jac_y = _node_alpha_jacobian(ys).reshape(s_count, order, 3, 9)
+        lam = sw2[..., None] * alpha  # dE / d alpha_g
+        grad_y = jnp.einsum("sgkj,sgk->sgj", jac_y, lam).reshape(y.shape)  # dE / d y_g
+        curv = sw2[..., None, None] * jnp.einsum("sgki,sgkj->sgij", jac_y, jac_y)
+        curv = curv + _node_alpha_hessian(ys, lam)  # (S, g, 9, 9): d2E / d y_g^2
     gd = _from_nodes(basis, scale, grad_y)  # dE / d data
     # dE / d rho at either end, (2, S, 6)
     h3 = h[:, None, None]
     mu = jnp.concatenate([h3 * gd[:, (1, 4)], h3 * h3 * gd[:, (2, 5)]], axis=-1).swapaxes(0, 1)
     if dtheta is not None:
-        tangent = _input_tangent(z, dtheta, basis, scale, data, curv, grad_y, gd, mu, steps)
-    sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
-    curv = (curv * sc[:, None, :, None] * sc[:, None, None, :]).reshape(s_count, order, 3, 3, 3, 3)
-    # (The unknown data padded to 8 with a zero column for this product, so that the
-    # transposes of its result run on even sizes: a chunk of 53 fits of 20 keys took
-    # 1.32x the time of two bubbles' against 1.36x, within the noise; not kept.)
-    hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products).reshape(s_count, SEGMENT, SEGMENT)
+        matrix = curv
+        if entries:
+            matrix = jnp.stack([jnp.stack(row, axis=-1) for row in curv], axis=-2)
+            matrix = matrix.reshape(s_count, order, 9, 9)
+        tangent = _input_tangent(z, dtheta, basis, scale, data, matrix, grad_y, gd, mu, steps)
+    if entries:
+        # The basis product as one matrix product: the entries `C[(d,l),(e,k)] h^-(d+e)`
+        # stacked with the 63 `(g, d, e)` of each segment and pair of components `(l, k)`
+        # contiguous, `(S x 9, 63)`, times the constant `_basis_products` `(63, (DATA -
+        # 2)^2)`, then reordered to `(S, (m, l), (n, k))`. (Stacked as `(S, g, 9, 9)`
+        # and left to `einsum`, as below, XLA transposed them into `(63, S x 9)` first:
+        # 1007 segments at 7 nodes 12.0 against 10.3 ms, one core, alternating runs.)
+        inv = jnp.repeat(1.0 / h, order)  # h^-1 per node
+        powers = [jnp.ones_like(inv), inv, inv * inv, inv * inv * inv, (inv * inv) * (inv * inv)]
+        pairs = [(d, e) for d in range(3) for e in range(3)]
+        lanes = [
+            jnp.stack([powers[d + e] * curv[3 * d + l][3 * e + k] for d, e in pairs], axis=-1)
+            for l in range(3)
+            for k in range(3)
+        ]
+        lanes = jnp.stack([c.reshape(s_count, -1) for c in lanes], axis=1)
+        lanes = lanes.reshape(s_count * 9, -1)
+        hd = lanes @ products.reshape(lanes.shape[-1], -1)
+        hd = hd.reshape(s_count, 3, 3, DATA - 2, DATA - 2).transpose(0, 3, 1, 4, 2)
+    else:
+        sc = jnp.repeat(_per_order(h), 3, axis=-1)  # (S, 9): h^-d per entry of y
+        curv = curv * sc[:, None, :, None] * sc[:, None, None, :]
+        curv = curv.reshape(s_count, order, 3, 3, 3, 3)
+        # (The unknown data padded to 8 with a zero column for this product, so that the
+        # transposes of its result run on even sizes: a chunk of 53 fits of 20 keys took
+        # 1.32x the time of two bubbles' against 1.36x, within the noise; not kept.)
+        hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products)
+    hd = hd.reshape(s_count, SEGMENT, SEGMENT)
     # to the unknowns: T = diag(T_0, I, T_1), T_k = diag(h, h^2) d rho / d (omega, alpha)
     per = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None]
     t0, t1 = per * dend  # (S, 6, 6) each
@@ -1022,6 +1232,15 @@ def _key_deltas(keys: Array) -> Array:
 
 
 CHUNK = 1024  # most segments per chunk of the solver's per-segment work (`_by_chunks`)
+# Hessians of at least this many segments at once (fits of ~257 keys and more, and the
+# vmapped members' chunks of ~CHUNK segments) take the node curvatures entry by entry
+# (`_node_entries`), smaller ones as batched products. The entries run faster: whole
+# fits of 1000 keys 22.9 against 27.3 ms and of 10^4 keys 270 against 326 ms (100 keys,
+# below the bound, 4.55 against 5.15 ms), the vmapped 1000 x 20 batch 0.63-0.68 against
+# 0.82-0.85 s on one core (alternating runs in one process); but they compile ~0.8 s
+# slower (the Hessian alone 2.0 against 1.2 s; the first eager fit of 10 keys, new
+# processes, 6.1 against 5.3 s), which a small fit would not win back.
+ENTRY_ROWS = 256
 
 
 def _map_in_chunks(fn, xs, most: int, strided: bool = False):
@@ -1122,12 +1341,14 @@ def _group_loop(z: Array, careful: Array) -> Array:
     """`_segment_hessian` `(S, SEGMENT, SEGMENT)` of the segment inputs `z` at the
     `GROUP_ORDER`-node rule, or with `careful` at the energy's `QUAD_ORDER`-node one in
     two groups of `GROUP_ORDER` (`_hessian_rules`): a loop
-    over groups 0, or 1 and 2, in one piece."""
+    over groups 0, or 1 and 2, in one piece; from `ENTRY_ROWS` segments on with the node
+    curvatures entry by entry (`_segment_hessian(entries=True)`)."""
     tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
+    entries = z.shape[0] >= ENTRY_ROWS
 
     def group(i, acc):
         rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
-        return acc + _segment_hessian(z, GROUP_ORDER, rule=rule)
+        return acc + _segment_hessian(z, GROUP_ORDER, rule=rule, entries=entries)
 
     zero = jnp.zeros((z.shape[0], SEGMENT, SEGMENT), z.dtype)
     return jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
@@ -1196,11 +1417,10 @@ def _key_hessian(hess: Array, weight: Array, mask: Array) -> tuple[Array, Array,
     `W H W + diag(mask)` with `W = diag(weight)`: `weight` is zero at the pinned
     (masked) unknowns, which are decoupled with unit curvature.
     """
-    n, b = weight.shape
-    dtype = hess.dtype
+    b = weight.shape[1]
     hll = hess[:, _Z_LEFT, _Z_LEFT]
-    hlr = jnp.zeros((n - 1, b, b), dtype).at[:, :, :6].set(hess[:, _Z_LEFT, _Z_RIGHT])
-    hrr = jnp.zeros((n - 1, b, b), dtype).at[:, :6, :6].set(hess[:, _Z_RIGHT, _Z_RIGHT])
+    hlr = jnp.pad(hess[:, _Z_LEFT, _Z_RIGHT], ((0, 0), (0, 0), (0, b - 6)))
+    hrr = jnp.pad(hess[:, _Z_RIGHT, _Z_RIGHT], ((0, 0), (0, b - 6), (0, b - 6)))
     return _pinned_blocks(hll, hlr, hrr, weight, mask)
 
 
@@ -1209,13 +1429,13 @@ def _pinned_blocks(hll, hlr, hrr, weight, mask) -> tuple[Array, Array, Array]:
     `hlr`, `hrr`) summed into the block-tridiagonal `(diag, lower, upper)` `(n, b, b)`, as
     `W H W + diag(mask)`, `W = diag(weight)` (`(n, b)`, zero at the pinned unknowns:
     decoupled, unit curvature)."""
-    n, b = weight.shape
-    dtype = hll.dtype
-    diag = jnp.zeros((n, b, b), dtype).at[:-1].add(hll).at[1:].add(hrr)
-    upper = jnp.zeros((n, b, b), dtype).at[:-1].set(hlr)
-    lower = jnp.zeros((n, b, b), dtype).at[1:].set(jnp.swapaxes(hlr, -1, -2))
+    first, last = ((0, 1), (0, 0), (0, 0)), ((1, 0), (0, 0), (0, 0))  # pad the first or last key
+    diag = jnp.pad(hll, first) + jnp.pad(hrr, last)
+    upper = jnp.pad(hlr, first)
+    lower = jnp.pad(jnp.swapaxes(hlr, -1, -2), last)
     w = weight[:, :, None]
-    diag = diag * w * weight[:, None, :] + jax.vmap(jnp.diag)(mask.astype(diag.dtype))
+    eye = jnp.eye(weight.shape[1], dtype=diag.dtype)
+    diag = diag * w * weight[:, None, :] + mask.astype(diag.dtype)[:, :, None] * eye
     upper = upper * w * jnp.roll(weight, -1, axis=0)[:, None, :]
     lower = lower * w * jnp.roll(weight, 1, axis=0)[:, None, :]
     return diag, lower, upper
