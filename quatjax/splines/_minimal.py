@@ -354,6 +354,25 @@ def _cross3(p: list, q: list) -> list:
     return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
 
 
+def _stored(weight: Array):
+    """`keep(tree)`: each array of `tree` divided by a one that XLA cannot fold,
+    `(1 + w) / (1 + w)` of the node weights `w >= 0` (exactly 1, no derivative), so that
+    XLA's CPU fusion stores it rather than copying it into every consumer: it copies a
+    cheap producer (products, sums) into each fusion that reads it, but no division.
+
+    Measured on 1007 segments x 7 nodes (one core, alternating runs): the Hessian's node
+    curvatures entry by entry (`_node_entries`) without it 24.7k fused instructions
+    against 8.4k, compiled in 3.3 against 2.0 s and ran 10.4 against 8.5 ms (with only
+    the coefficients and the rows of `A` stored, 2.4 s and 9.0 ms); in the node gradient
+    (`_node_alpha_gradient`: the coefficients, `lam` and the slopes), the segments'
+    gradient 2.44 against 2.74 ms at 12 nodes. (`jax.lax.optimization_barrier` changed
+    nothing, and none was left in the compiled program; a product with the identity as
+    the barrier: 5.3 s and 16.8 ms.)
+    """
+    one = jax.lax.stop_gradient((1.0 + weight) / (1.0 + weight))
+    return lambda tree: jax.tree_util.tree_map(lambda x: x / one, tree)
+
+
 def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     """`alpha` `(..., 3)` at `y = (r, r', r'')` `(..., 9)` and `d (w |alpha|^2 / 2) / dy`.
 
@@ -366,11 +385,7 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     the energy's gradient took 2.7 (29) ms against 3.6 (39) with the Jacobian, and
     ~4.1 (54) with this product written on `(..., 3)` arrays (alternating runs).
     """
-    one = (1.0 + weight) / (1.0 + weight)
-
-    def keep(t):
-        return jax.tree_util.tree_map(lambda x: x / one, t)
-
+    keep = _stored(weight)  # the factors shared by the gradient's components
     r = [y[..., k] for k in range(0, 3)]
     v = [y[..., k] for k in range(3, 6)]
     acc = [y[..., k] for k in range(6, 9)]
@@ -611,19 +626,9 @@ def _node_entries(y: Array, weight: Array) -> tuple[list, list]:
     the basis product's transposing copy.)
     """
     y, weight = y.reshape(-1, 9), weight.reshape(-1)
-    # `keep` divides by a one that XLA cannot fold (`(1 + w) / (1 + w)`, exactly 1 for
-    # the finite weights here): XLA's CPU fusion copies a cheap producer into each of
-    # its consumers but not a division, so the factors shared by many entries (the
-    # inputs, the coefficients, the features, the rows of `A`, `lam`, the products
-    # `(d2F/du2) G`) are computed once and stored. On 1007 segments x 7 nodes without
-    # it: 24.7k fused instructions against 8.4k, the Hessian compiled in 3.3 against
-    # 2.0 s and ran 10.4 against 8.5 ms (one core); with only the coefficients and
-    # rows kept, 2.4 s and 9.0 ms.
-    one = (1.0 + weight) / (1.0 + weight)
-
-    def keep(t):
-        return jax.tree_util.tree_map(lambda x: x / one, t)
-
+    # the factors shared by many entries stored once (`_stored`): the inputs, the
+    # coefficients, the features, the rows of `A`, `lam`, the products `(d2F/du2) G`
+    keep = _stored(weight)
     r = keep([y[:, k] for k in range(0, 3)])
     v = keep([y[:, k] for k in range(3, 6)])
     acc = keep([y[:, k] for k in range(6, 9)])
@@ -935,6 +940,11 @@ def _segment_hessian(
     key's, dense on the right's), which themselves had been 44-47 against 60 ms
     with a dense `M_g`.
 
+    With `entries`, the node curvatures are summed entry by entry on the nodes as one
+    flat axis (`_node_entries`) and stacked straight into the basis product's operand:
+    faster from a few hundred segments on, slower to compile (`ENTRY_ROWS`, which
+    `_group_loop` applies); the same Hessian to rounding.
+
     A `BlockNewton(careful=False)` takes it at `HESSIAN_ORDER` = 8 nodes (the default
     solver at 6 and 12, `_newton_hessian`), the energy and
     its gradient at `QUAD_ORDER` = 12: the 8-node Hessian differs from the 12-node one by
@@ -1237,9 +1247,10 @@ CHUNK = 1024  # most segments per chunk of the solver's per-segment work (`_by_c
 # (`_node_entries`), smaller ones as batched products. The entries run faster: whole
 # fits of 1000 keys 22.9 against 27.3 ms and of 10^4 keys 270 against 326 ms (100 keys,
 # below the bound, 4.55 against 5.15 ms), the vmapped 1000 x 20 batch 0.63-0.68 against
-# 0.82-0.85 s on one core (alternating runs in one process); but they compile ~0.8 s
-# slower (the Hessian alone 2.0 against 1.2 s; the first eager fit of 10 keys, new
-# processes, 6.1 against 5.3 s), which a small fit would not win back.
+# 0.82-0.85 s on one core (alternating runs in one process); but they compile ~0.8-1.1 s
+# slower (the Hessian alone 2.0 against 1.2 s; in new processes the first eager fit of
+# 10 keys 6.1 against 5.3 s, of 10^4 keys 7.8-8.0 against 6.7-6.8 s), which a small fit
+# would not win back.
 ENTRY_ROWS = 256
 
 
@@ -1429,10 +1440,12 @@ def _pinned_blocks(hll, hlr, hrr, weight, mask) -> tuple[Array, Array, Array]:
     `hlr`, `hrr`) summed into the block-tridiagonal `(diag, lower, upper)` `(n, b, b)`, as
     `W H W + diag(mask)`, `W = diag(weight)` (`(n, b)`, zero at the pinned unknowns:
     decoupled, unit curvature)."""
-    first, last = ((0, 1), (0, 0), (0, 0)), ((1, 0), (0, 0), (0, 0))  # pad the first or last key
-    diag = jnp.pad(hll, first) + jnp.pad(hrr, last)
-    upper = jnp.pad(hlr, first)
-    lower = jnp.pad(jnp.swapaxes(hlr, -1, -2), last)
+    # per-segment blocks to key blocks: a zero block after the last segment (the left
+    # nodes') or before the first (the right nodes')
+    after, before = ((0, 1), (0, 0), (0, 0)), ((1, 0), (0, 0), (0, 0))
+    diag = jnp.pad(hll, after) + jnp.pad(hrr, before)
+    upper = jnp.pad(hlr, after)
+    lower = jnp.pad(jnp.swapaxes(hlr, -1, -2), before)
     w = weight[:, :, None]
     eye = jnp.eye(weight.shape[1], dtype=diag.dtype)
     diag = diag * w * weight[:, None, :] + mask.astype(diag.dtype)[:, :, None] * eye
