@@ -354,6 +354,19 @@ def _cross3(p: list, q: list) -> list:
     return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
 
 
+def _alpha_of_parts(r, v, acc, x, rx, rxa, pp, coef) -> list:
+    """The body angular acceleration of `_so3.body_rates` per component (lists of 3),
+    `alpha = J_r(r) r'' + 2 p (-a' x + b' r x x) + b r' x x`, from `r, r', r''`, the
+    parts `x = r x r'`, `r x x`, `r x r''` and `p = r . r'`, and `(a, b, a', b')` at
+    `s = r . r`: the node gradient's and `_node_entries`' one formula."""
+    a, b, a1, b1 = coef
+    vx, rrxa = _cross3(v, x), _cross3(r, rxa)
+    return [
+        acc[k] - a * rxa[k] + b * rrxa[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
+        for k in range(3)
+    ]
+
+
 def _stored(weight: Array):
     """`keep(tree)`: each array of `tree` divided by a one that XLA cannot fold,
     `(1 + w) / (1 + w)` of the node weights `w >= 0` (exactly 1, no derivative), so that
@@ -391,17 +404,10 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     acc = [y[..., k] for k in range(6, 9)]
     s = _dot3(r, r)
     a, b, a1, b1, a2, b2 = keep(coefficient_table(s, 6))
-    # alpha = J_r(r) r'' + 2 (r . r') (-a' x + b' r x x) + b r' x x, x = r x r' (`body_rates`)
     x = _cross3(r, v)
     rx = _cross3(r, x)
-    ddx = _cross3(r, acc)
-    rddx = _cross3(r, ddx)
-    vx = _cross3(v, x)
     pp = _dot3(r, v)
-    alpha = [
-        acc[k] - a * ddx[k] + b * rddx[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
-        for k in range(3)
-    ]
+    alpha = _alpha_of_parts(r, v, acc, x, rx, _cross3(r, acc), pp, (a, b, a1, b1))
     lam = keep([weight * c for c in alpha])
     lxr = _cross3(lam, r)
     ll, qq, vv = _dot3(lam, r), _dot3(r, acc), _dot3(v, v)
@@ -638,12 +644,7 @@ def _node_entries(y: Array, weight: Array) -> tuple[list, list]:
     rx = _cross3(r, x)
     pp, qq, vv = keep((_dot3(r, v), _dot3(r, acc), _dot3(v, v)))
     x, rxa, rx = keep((x, rxa, rx))
-    # alpha = J_r(r) r'' + 2 (r . r') (-a' x + b' r x x) + b r' x x, x = r x r'
-    vx, rrxa = _cross3(v, x), _cross3(r, rxa)
-    alpha = [
-        acc[k] - a * rxa[k] + b * rrxa[k] + 2.0 * pp * (b1 * rx[k] - a1 * x[k]) + b * vx[k]
-        for k in range(3)
-    ]
+    alpha = _alpha_of_parts(r, v, acc, x, rx, rxa, pp, (a, b, a1, b1))
     # A = d alpha / d (r, r', r'') by rows (`_node_alpha_jacobian`): with K = [r]x,
     # K^2 = r r^T - s I, d alpha / d r'' = I - a K + b K^2, d alpha / d r' = 2 q r^T
     # + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x) (q = -a' x + b' r x x), and row k
