@@ -578,8 +578,8 @@ def versions_line(results) -> str:
 
 def markdown(results) -> str:
     out = []
-    if results.get("versions"):
-        out.append(versions_line(results))
+    if versions := versions_line(results):
+        out.append(versions)
     out.append(
         "Sampling 10^5 times on a 100-key curve (jitted; SciPy `RotationSpline.__call__`):\n"
     )
