@@ -40,6 +40,8 @@ def _segment_energy_in_unknowns(u, z, order=m.QUAD_ORDER):
 
 # jitted once per module, so that the parametrised tests share their compilations, with
 # the fit's compiler options (the same results, compiled in ~0.6x the time)
+_alpha_hessian = jit(jax.vmap(jax.hessian(lambda y, lam: lam @ m._node_alpha(y))))
+_closed_alpha_hessian = jit(m._node_alpha_hessian)
 _node_energy = lambda y, w: 0.5 * w * jnp.sum(m._node_alpha(y) ** 2)  # noqa: E731
 _energy_hessian_at_nodes = jit(jax.vmap(jax.hessian(_node_energy)))
 
@@ -85,16 +87,20 @@ def _random_rotations(seed: int, spread: float, n: int = N_KEYS):
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("scale", [1e-4, 0.3, 0.99, 1.01, 2.5])
 def test_node_curvature_equals_autodiff(dtype, scale):
-    """The closed forms of each node's energy `w |alpha|^2 / 2`, its Hessian entry by entry
-    (`_node_entries`) and its gradient (`_node_alpha_gradient`, with `alpha` itself),
-    against `jax.hessian` and `jax.grad`, on both sides of the series threshold."""
+    """The closed forms of the curvature of `lam . alpha` (`_node_alpha_hessian`) and of
+    each node's energy `w |alpha|^2 / 2`, its Hessian entry by entry (`_node_entries`)
+    and its gradient (`_node_alpha_gradient`, with `alpha` itself), against
+    `jax.hessian` and `jax.grad`, on both sides of the series threshold."""
     rng = np.random.default_rng(0)
     y = rng.normal(size=(200, 9))
     r = y[:, 0:3] / np.linalg.norm(y[:, 0:3], axis=-1, keepdims=True)
     y[:, 0:3] = r * scale * rng.uniform(0.9, 1.1, size=(200, 1))  # |r| near `scale`
-    y = jnp.asarray(y, dtype)
+    y, lam = jnp.asarray(y, dtype), jnp.asarray(rng.normal(size=(200, 3)), dtype)
     weight = jnp.asarray(rng.uniform(0.1, 1.0, size=200), dtype)
     tol = 2e-13 if dtype == jnp.float64 else 2e-5
+    # the curvature of `lam . alpha` alone (`_node_alpha_hessian`, the products form's)
+    got, ref = _closed_alpha_hessian(y, lam), _alpha_hessian(y, lam)
+    assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
     ref_grad, ref_hess = _alpha_gradient(y, weight), _energy_hessian_at_nodes(y, weight)
     grad, hess = _closed_node_curvature(y, weight)
     assert float(jnp.max(jnp.abs(hess - ref_hess)) / jnp.max(jnp.abs(ref_hess))) < tol
