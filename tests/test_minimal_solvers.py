@@ -224,7 +224,7 @@ def test_eager_fit_program_is_found_again_by_the_persistent_cache(caplog):
 
     times, keys = walk(6, 80, seed=3)  # the shapes of the options test above
     args = (jnp.asarray(times), jnp.asarray(keys), np.zeros((6, _minimal.BLOCK), bool))
-    args += (jnp.zeros(3), jnp.zeros(3), None, 256, True)
+    args += (jnp.zeros(3), jnp.zeros(3), jnp.zeros(5), None, 256, True)
     eager = _minimal._top_level_fit(jax.default_backend()).program.lower(*args).as_text()
     assert "callback" not in eager
     assert "callback" in _minimal._fit.lower(*args).as_text()  # error_if inside a jit

@@ -814,6 +814,17 @@ def test_one_long_fit_in_parts_equals_one_program(monkeypatch):
     # the world-frame end velocities, met by the first and last windows
     np.testing.assert_allclose(glued.angular_velocity(times[0]), ends["start_velocity"], atol=1e-10)
     np.testing.assert_allclose(glued.angular_velocity(times[-1]), ends["end_velocity"], atol=1e-10)
+    # turns are sliced with the windows (one at a glue key, one in an overlap): the same
+    # curve as one program, its keys' signs turned alike
+    turns = np.zeros(n - 1)
+    turns[[5, glues[0], glues[1] + 10, n - 3]] = [-1, -1, -2, -1]
+    glued_turned, one_turned = fit("3", turns=turns), fit("1", turns=turns)
+    assert calls[-1] == 3 and glued_turned.result == optx.RESULTS.successful
+    np.testing.assert_array_equal(glued_turned.keys, one_turned.keys)
+    scale = float(jnp.abs(one_turned.coefficients).max())
+    np.testing.assert_allclose(
+        glued_turned.coefficients, one_turned.coefficients, atol=1e-9 * scale
+    )
 
     # checks: a NaN key in the last window and repeated times in the first; the times'
     # check comes first in `_INPUT_CHECKS`, as one program reports it

@@ -27,25 +27,36 @@ def _optimum(times, keys, curve, ends=None):
     return min(found)
 
 
-# (step in degrees, clamped ends). The long-interval walk (seed 3: 1.57 s beside
-# 0.40-0.78 s), where one chart per interval stops 2.9e-5 above the optimum at 135
-# degrees (clamped 1.5e-5) and 30-93% above it from 150 degrees
-# (`test_riemannian_cubic.py`), the optimum turning once around S^3 on the long
-# interval. With 4 pieces `J` was within 1.3e-10 of the optimum at 135-175 degrees,
+# (step in degrees, clamped ends, the long interval's turn). The long-interval walk
+# (seed 3: 1.57 s beside 0.40-0.78 s). With every interval the shorter way (turn 0), one
+# chart per interval stops 2.9e-5 above that winding's optimum at 135 degrees (clamped
+# 1.5e-5) and 30-93% above the optimum from 150 degrees (`test_riemannian_cubic.py`),
+# where the fit in pieces, started from it, moves on to a curve that turns once around
+# S^3 on the long interval (the other way: `4 pi - |d|` against the key step `d`). At
+# 120 and 135 degrees the fit in pieces stays with the shorter way (J 183.99 and
+# 225.88), but that winding is not the least: turned by -2 there (`turns`), the fit in
+# pieces reaches the curve that turns around S^3 (J 109.91 and 111.90, 0.60x and 0.50x).
+# With 4 pieces `J` was within 1.3e-10 of the optimum of its winding in every case,
 # natural and clamped, below it by up to that much: the oracle's own error (its `J`
 # moves 1.2e-10 at half the Runge-Kutta step, in 8 pieces).
-SPINS = [(135, False), (150, False), (175, True)]
+SPINS = [(135, False, 0), (150, False, 0), (175, True, 0), (120, False, -2), (135, False, -2)]
 
 
-@pytest.mark.parametrize(("step", "clamped"), SPINS)
-def test_pieces_reach_the_optimum_that_spins_around(step, clamped):
+@pytest.mark.parametrize(("step", "clamped", "turn"), SPINS)
+def test_pieces_reach_the_optimum_of_their_winding(step, clamped, turn):
     times, keys = walk(6, step, seed=3)
     kwargs, ends = clamped_ends(keys, 3) if clamped else ({}, None)
     plain = qs.fit_minimal_acceleration(times, keys, **kwargs)
-    curve = qs.fit_minimal_acceleration(times, keys, pieces=4, **kwargs)
+    turns = np.array([0, 0, turn, 0, 0])
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=4, turns=turns, **kwargs)
     j_true = _optimum(times, plain.keys, curve, ends)
-    excess = (float(qs.energy(curve, order=32)) - j_true) / j_true
+    j = float(qs.energy(curve, order=32))
+    excess = (j - j_true) / j_true
     assert abs(excess) < 1e-9, excess  # the 1e-6 goal, and the oracle's accuracy
+    if turn:  # the turn around S^3: far below the shorter way's optimum
+        shorter = qs.fit_minimal_acceleration(times, keys, pieces=4, **kwargs)
+        assert j < 0.65 * float(qs.energy(shorter, order=32))
+        assert int(curve.stats["num_steps"]) <= 6  # measured 4
     # the keys' rows are the keys, the curve C2 at keys and knots alike
     t, k = curve.times[::4], curve.keys[::4]
     np.testing.assert_array_equal(t, times)
@@ -202,9 +213,10 @@ def test_joint_derivatives_equal_automatic_differentiation():
     value, grad, hess = jax.jit(pc._segment_derivatives)(u, nodes, h)
     energy = pc._segment_energy_at
     args = (pc._segment_inputs_at(u, h), nodes[:-1], nodes[1:])
-    np.testing.assert_allclose(value, jax.vmap(energy)(*args), rtol=1e-13)
-    ref_grad = jax.vmap(jax.grad(energy))(*args)
-    ref_hess = jax.vmap(jax.hessian(energy))(*args)
+    # the references jitted (eager, op by op, the test took 53 s alone against 46)
+    np.testing.assert_allclose(value, jax.jit(jax.vmap(energy))(*args), rtol=1e-13)
+    ref_grad = jax.jit(jax.vmap(jax.grad(energy)))(*args)
+    ref_hess = jax.jit(jax.vmap(jax.hessian(energy)))(*args)
     # (measured: 6e-16 and 4e-16 of the largest entry)
     tol = 1e-12 * float(jnp.abs(ref_grad).max())
     np.testing.assert_allclose(grad[:, :-1], ref_grad[:, :-1], rtol=0.0, atol=tol)

@@ -163,8 +163,10 @@ def clamped_ends(keys, seed):
 # measured 4.6e-11, 1.3e-7, 2.1e-6, 1.9e-10, 1.4e-7 and 3.6e-6 with three bubbles per
 # segment; with two, 7.5e-10, 8.9e-7, 1.8e-5, 3.4e-8, 2.1e-6 and 1.2e-5; before the
 # segments took their chart at the middle of their key step, 5.6e-9, 4.2e-5, 5.6e-4,
-# 2.5e-8, 6.3e-5 and 7.7e-6). Seed 3's walk has one long interval (1.57 s beside
-# 0.40-0.78 s) that the optimum spins around on: the hardest walk found. At 135 degrees
+# 2.5e-8, 6.3e-5 and 7.7e-6). Each optimum is the Riemannian cubic of the shorter way
+# round that shooting finds from the fit; other ways round can have far less `J`
+# (`test_turns.py`). Seed 3's walk has one long interval (1.57 s beside 0.40-0.78 s)
+# that the optimum spins around on: the hardest walk found. At 135 degrees
 # the fit is 2.9e-5 above its optimum there (clamped: 1.5e-5), above the 1e-5 asked of
 # it (a fourth bubble gave 2.8e-6, at twice the time of a batch's chunk); from 150
 # degrees it is 30-93% above a Riemannian cubic that shooting in 8-16 pieces finds (the

@@ -2,8 +2,9 @@
 
 Closed-form curves: `piecewise_slerp` (C0), `squad` (C1), `catmull_rom` (C1),
 `bspline` (C2, approximating); and `fit_minimal_acceleration`, the interpolating
-curve of least angular acceleration (C2), found with optimistix. `energy(curve)`
-is the integral of the squared angular acceleration.
+curve of least angular acceleration (C2), found with optimistix, and `search_turns`,
+a search over the ways round it takes between keys. `energy(curve)` is the integral
+of the squared angular acceleration.
 """
 
 from ._banded import BlockTridiagonal as BlockTridiagonal
@@ -23,3 +24,4 @@ from ._minimal import MinimalAcceleration as MinimalAcceleration
 from ._minimal import default_solver as default_solver
 from ._minimal import fit_minimal_acceleration as fit_minimal_acceleration
 from ._newton import BlockNewton as BlockNewton
+from ._turns import search_turns as search_turns

@@ -44,7 +44,11 @@ bubbles give 1.8e-7 at 90 degrees, 3.6e-6 at 120 (two: 1.6e-6 and 1.2e-5) and 2.
 135; from 150 degrees, shooting in pieces finds a Riemannian cubic there whose `J` the
 fit's exceeds by 30-93%, and which the solver does not reach: the curve turns once around
 S^3 there, which one chart does not follow; `pieces=4` (free knots, four charts per
-interval: `_pieces`) reaches it, within 1.3e-10 (docs/fitting.md). The middle chart
+interval: `_pieces`) reaches it, within 1.3e-10 (docs/fitting.md). These are against the
+optimum of the shorter way round on every interval, which the fit starts from; `J` is
+not convex in the way round, and other windings (`turns`: `_turned`, `_wound_deltas`)
+can have far less `J` (at 120 degrees on that walk 0.39x, the long interval turned the
+other way round). The middle chart
 cost 1.02x the time of a vmapped chunk of 53 fits of 20 keys, 0.98x at 1000 keys and
 1.09x at 10^4 keys; the third bubble (blocks of 15 unknowns per key instead of 12, the
 bubbles condensed out of each factorisation: `BlockNewton.local`) 1.31x, 1.10x and
@@ -1141,10 +1145,15 @@ class _Problem(eqx.Module):
     # `(n, BLOCK)` units of the unknowns: the solver works on `x / scale`
     # (`_unknown_scale`); once, for the same reason
     scale: Array
+    # `(n-1,)` 1 where a segment's step goes once more around S^3 (`_wound_deltas`)
+    around: Array
 
-    def __init__(self, times: Array, keys: Array, mask: Array, fixed: Array):
+    def __init__(self, times, keys, mask, fixed, around=None):
         self.times, self.keys, self.mask, self.fixed = times, keys, mask, fixed
-        self.deltas = _key_deltas(keys)
+        if around is None:
+            around = jnp.zeros(keys.shape[:-2] + (keys.shape[-2] - 1,), keys.dtype)
+        self.around = around
+        self.deltas = _wound_deltas(keys, around)
         self.scale = _unknown_scale(times)
 
     @property
@@ -1240,6 +1249,40 @@ def _unknown_scale(times: Array) -> Array:
 def _key_deltas(keys: Array) -> Array:
     """`Log(q_i^-1 q_i+1)` (rotation vectors, rad) of consecutive keys, `(n-1, 3)`."""
     return 2.0 * _rel_log(keys[:-1], keys[1:])
+
+
+# The turns a segment's chart holds (`fit_minimal_acceleration`'s `turns`). A full turn
+# further along the step (`2 pi + |d|`, |r| up to `pi + |d| / 2`) was tried and dropped:
+# on the long-interval walk at 120 degrees its fit slid past the chart's antipode into
+# the other way round's basin (an S^3 arc of 2.29 against the 4.19 asked, `J` 77.72
+# against 72.19 for `turns = -1`): in one chart the way round is the start's, not a
+# constraint (S^3 without a point is contractible).
+TURNS = (-2, -1, 0)
+TURN_STEP = 0.1  # the least key step (rad) a turn may wind (`_turns_valid`)
+
+
+def _wound_deltas(keys: Array, around: Array) -> Array:
+    """The segments' steps `(n-1, 3)`: `d = Log(q_i^-1 q_i+1)` (`_key_deltas`, the
+    quaternions as they are), and where `around` is 1, `d - 4 pi d / |d|`: the same
+    quaternion step, once more around S^3 the other way (`Exp` of either is `q_i^-1
+    q_i+1`)."""
+    d = _key_deltas(keys)
+    s = jnp.sum(d * d, axis=-1, keepdims=True)
+    wound = around[..., None] > 0
+    # the length only where wound: `1 / |d|` and its derivative are not finite at d = 0
+    theta = jnp.sqrt(jnp.where(wound, s, 1.0))
+    return jnp.where(wound, d - (4.0 * jnp.pi) * d / theta, d)
+
+
+def _turned(keys: Array, turns: Array) -> tuple[Array, Array]:
+    """Sign-continuous `keys` `(n, 4)` turned by `turns` `(n-1,)` (integers in `TURNS`):
+    the keys with the signs of the path that turns through `d_i + 2 pi k_i d_i / |d_i|`
+    on segment `i` (`k = -1` ends it on `-q_i+1`, the same rotation, whose step from
+    `q_i` is the other way round), and `around`, the segments whose step
+    `_wound_deltas` takes once more around S^3 (`k = -2`)."""
+    flips = jnp.where(turns == -1, -1.0, 1.0).astype(keys.dtype)
+    signs = jnp.concatenate([jnp.ones((1,), keys.dtype), jnp.cumprod(flips)])
+    return keys * signs[:, None], (turns == -2).astype(keys.dtype)
 
 
 CHUNK = 1024  # most segments per chunk of the solver's per-segment work (`_by_chunks`)
@@ -1472,8 +1515,9 @@ def _segment_inputs(x: Array, deltas: Array, h: Array) -> Array:
 
 
 @jax.custom_jvp
-def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) -> Array:
-    """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`.
+def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array, around) -> Array:
+    """The identity on the solution `x`, carrying its derivative w.r.t. `times, keys, fixed`
+    (`around`: the segments wound once more around S^3, `_wound_deltas`).
 
     At the optimum `g(x, theta) = grad_x J = 0`, so `dx = -H^-1 (dg/dtheta) dtheta`.
     `H` (block tridiagonal) is assembled from the closed-form `(SEGMENT, SEGMENT)` Hessians of
@@ -1503,12 +1547,12 @@ def _implicit(x: Array, times: Array, keys: Array, mask: Array, fixed: Array) ->
 
 @_implicit.defjvp
 def _implicit_jvp(primals, tangents):
-    x, times, keys, mask, fixed = primals
-    _, dtimes, dkeys, _, dfixed = tangents
+    x, times, keys, mask, fixed, around = primals
+    _, dtimes, dkeys, _, dfixed, _ = tangents
     free = (~mask).astype(x.dtype)
     xe = jnp.where(mask, fixed, x)
 
-    deltas, ddeltas = jax.jvp(_key_deltas, (keys,), (dkeys,))
+    deltas, ddeltas = jax.jvp(lambda k: _wound_deltas(k, around), (keys,), (dkeys,))
     h, dh = jnp.diff(times), jnp.diff(dtimes)
     z = _segment_inputs(xe, deltas, h)
     dxe = jnp.where(mask, dfixed, 0.0)
@@ -1704,6 +1748,7 @@ def fit_minimal_acceleration(
     max_steps: int | None = 256,
     throw: bool = True,
     pieces: int = 1,
+    turns: ArrayLike | None = None,
 ) -> MinimalAcceleration:
     """Fit the interpolating rotation curve of least angular acceleration.
 
@@ -1741,6 +1786,18 @@ def fit_minimal_acceleration(
       limits the joint solve): with 4 pieces 5-10 times the time of the default on 6
       keys, 16 at 100 and 32 at 1000; a first call takes ~35 s, and a gradient through
       it 72 s to compile (no threads or windows, as the default has).
+    - `turns`: optional `(n-1,)` integers in `{-2, -1, 0}`, one per key interval: the
+      way round on interval `i`, as the step `d_i + 2 pi k_i d_i / |d_i|` of its chart
+      from the shorter key step `d_i = Log(q_i^-1 q_i+1)` (`|d_i| <= pi`): 0 (the
+      default) the shorter way, -1 the other way round (through `2 pi - |d_i|`
+      against `d_i`), -2 once around S^3 the other way (`4 pi - |d_i|` against
+      `d_i`); a turned interval needs a key step of at least 0.1 rad, whose axis it
+      takes. `J` is not convex in the way round, and the fit finds the optimum of the
+      winding it starts from (its chart's and its start's; not a constraint): on a
+      long interval beside short ones at large steps, another way round can have far
+      lower `J` (README: Status). With `pieces=4` the joint solve starts from the
+      turned fit and reaches the optimum of its winding; one chart turned by -2 (its
+      rotation vector up to `2 pi - |d_i| / 2`) stays some percent above it.
 
     Under `jax.vmap` (many key sets of one length; a batch of none gives a batch of no
     curves) the members' solves run together;
@@ -1781,17 +1838,32 @@ def fit_minimal_acceleration(
     n = keys.shape[0] if keys.ndim == 2 else 0
     mask = _end_mask(max(n, 2), clamp)
     pieces = check_count(pieces, "pieces", 1)
+    turns = _turns_argument(turns, max(n, 2), dtype)
     if _is_jaxopt(solver):
         solver = _ByFields(solver)
     if pieces > 1:
         masks = (mask, _end_mask(max(pieces * (n - 1) + 1, 2), clamp))
-        curve = _fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces)
+        curve = _fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
         unsolved = curve.result != optx.RESULTS.successful
         # (the result is the joint solve's, a `BlockNewton` of its own: `_pieces`)
         return _thrown(curve, unsolved, None, max_steps) if throw else curve
-    args = (times, keys, mask, v0, v1, solver, max_steps, throw)
+    args = (times, keys, mask, v0, v1, turns, solver, max_steps, throw)
     alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
+
+
+def _turns_argument(turns, n: int, dtype):
+    """`turns` `(n-1,)` in `dtype` (zeros for `None`), checked for shape; its values
+    are checked with the other inputs (`_turns_valid`)."""
+    if turns is None:
+        return np.zeros((n - 1,), dtype)  # NumPy: nothing to dispatch in an eager call
+    turns = as_float(turns, "turns").astype(dtype)
+    if turns.shape != (n - 1,):
+        raise ValueError(
+            f"`turns` must have shape ({n - 1},), one entry per key interval, got shape "
+            f"{tuple(turns.shape)}."
+        )
+    return turns
 
 
 def _end_mask(n: int, clamp: tuple[bool, bool] = (False, False)) -> np.ndarray:
@@ -1812,12 +1884,12 @@ def _top_level_fit(backend: str):
     options = compiler_options(backend)
     jit_options = {"compiler_options": options} if options else {}
     program = eqx.filter_jit(_deferred_fit, **jit_options)
-    in_axes = (0, 0, None, 0, 0, None, None, None)
+    in_axes = (0, 0, None, 0, 0, 0, None, None, None)
     batched = eqx.filter_jit(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), **jit_options)
 
-    def fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
+    def fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
         curve, failed, index, unsolved = _on_cores(
-            program, batched, (times, keys, v0, v1), (mask, solver, max_steps, throw)
+            program, batched, (times, keys, v0, v1, turns), (mask, solver, max_steps, throw)
         )
         # The checks the program made, raised here by `equinox` (so that `EQX_ON_ERROR`
         # applies as inside a program and a vmapped batch raises if any member failed).
@@ -1825,7 +1897,7 @@ def _top_level_fit(backend: str):
         # `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
         # without, and 1.8-1.9 ms with the checks inside the program).
         if _maybe(failed):
-            messages = _failure_messages(failed, index, times, keys, v0, v1)
+            messages = _failure_messages(failed, index, times, keys, v0, v1, turns)
             curve = _branched_error_if(curve, failed, index, messages)
         return _thrown(curve, unsolved, solver, max_steps) if throw else curve
 
@@ -1868,11 +1940,12 @@ _SEEN_LOCK = threading.Lock()
 
 
 def _on_cores(program, batched, data: tuple, fixed: tuple):
-    """`program(times, keys, mask, v0, v1, solver, max_steps, throw)` with `data = (times,
-    keys, v0, v1)` and `fixed` the rest; under one eager `jax.vmap` on CPU with at least
-    `2 CHUNK` segments in all, the batch in equal parts on up to one thread per core
-    (`QUATJAX_FIT_THREADS` caps the threads, 1 for none); one eager fit of at least
-    `2 PART_SEGMENTS` segments, in overlapping windows of its keys likewise (`_in_parts`).
+    """`program(times, keys, mask, v0, v1, turns, solver, max_steps, throw)` with `data =
+    (times, keys, v0, v1, turns)` and `fixed` the rest; under one eager `jax.vmap` on CPU
+    with at least `2 CHUNK` segments in all, the batch in equal parts on up to one thread
+    per core (`QUATJAX_FIT_THREADS` caps the threads, 1 for none); one eager fit of at
+    least `2 PART_SEGMENTS` segments, in overlapping windows of its keys likewise
+    (`_in_parts`).
 
     XLA's CPU code runs a fit on one core (a 10^4-key fit and 1000 vmapped fits of 20
     keys took the same time under `taskset -c 0`), and two independent loops in one
@@ -1887,7 +1960,7 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     cannot serve: it traces its function, which nests the program's `jit` and its
     compiler options.)
     """
-    times, keys, v0, v1 = data
+    times, keys, v0, v1, turns = data
     mask, solver, max_steps, throw = fixed
     trace, arrays, workers = _eager_trace(), None, 0
     if trace is not None and jnp.ndim(keys) == 2:  # keys: one member's, (n, 4)
@@ -1899,7 +1972,7 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
         parts = _parts_of_one_fit(trace, data, solver)
         if parts >= 2:
             return _in_parts(program, data, fixed, parts)
-        return program(times, keys, mask, v0, v1, solver, max_steps, throw)
+        return program(times, keys, mask, v0, v1, turns, solver, max_steps, throw)
     from jax._src import core
     from jax._src.interpreters import batching
 
@@ -1919,10 +1992,11 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     arrays = [_repeat_last(a, size * workers) for a in arrays]
 
     def one(i):
-        t, k, v0, v1 = (a[i * size : (i + 1) * size] for a in arrays)
+        t, k, v0, v1, turns = (a[i * size : (i + 1) * size] for a in arrays)
         # waited for in its thread: dispatched without waiting, the parts queue on the
         # device one after another (measured: no faster than one part)
-        return jax.block_until_ready(batched(t, k, mask, v0, v1, solver, max_steps, throw))
+        out = batched(t, k, mask, v0, v1, turns, solver, max_steps, throw)
+        return jax.block_until_ready(out)
 
     # The first call of a part shape compiles: alone, so that the threads do not each
     # compile the same program.
@@ -1964,7 +2038,7 @@ def _parts_of_one_fit(trace, data: tuple, solver) -> int:
     `min(threads, segments // PART_SEGMENTS)` for one fit called eagerly on CPU (no
     `vmap`: `trace` None and no traced input) with the default solver (whose
     tolerance the glue check assumes), its inputs on one device."""
-    times, keys, v0, v1 = data
+    times, keys = data[:2]
     if trace is not None or solver is not None or jax.default_backend() != "cpu":
         return 0
     n = jnp.shape(keys)[0] if jnp.ndim(keys) == 2 else 0
@@ -2023,7 +2097,7 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
     Glued and one-program fits agreed to 4e-11 in the coefficients (the 150-degree
     walk; 1e-13 at 60 degrees) and equal keys (signs aligned across windows).
     """
-    times, keys, v0, v1 = (np.asarray(a) for a in data)
+    times, keys, v0, v1, turns = (np.asarray(a) for a in data)
     mask, solver, max_steps, throw = fixed
     n = keys.shape[0]
     size, starts, glues = _part_layout(n, parts)
@@ -2035,12 +2109,12 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
         window[0] = mask[0] if j == 0 else window[0]
         window[-1] = mask[-1] if last else window[-1]
         a, b = (v0 if j == 0 else rest), (v1 if last else rest)
-        out = program(
-            times[s : s + size], keys[s : s + size], window, a, b, solver, max_steps, throw
-        )
+        window_data = (times[s : s + size], keys[s : s + size], window, a, b)
+        out = program(*window_data, turns[s : s + size - 1], solver, max_steps, throw)
         return jax.block_until_ready(out)
 
-    key = ("parts", size, times.dtype, keys.dtype, v0.dtype, v1.dtype, max_steps, throw)
+    key = ("parts", size, times.dtype, keys.dtype, v0.dtype, v1.dtype, turns.dtype, max_steps)
+    key += (throw,)
     outs = _run_in_threads(one, parts, key)
     failed = [bool(o[1]) for o in outs]
     unsolved = [bool(o[3]) for o in outs]
@@ -2115,11 +2189,12 @@ _INPUT_CHECKS = (
     *input_checks(),  # `check_times_keys`': times, then keys
     "`start_velocity` must be finite.",
     "`end_velocity` must be finite.",
+    "`turns` must hold integers in {-2, -1, 0}, and may turn only key steps of at least 0.1 rad.",
 )
 _JAXOPT_FAILED = "The jaxopt solver did not converge: the energy gradient is not zero."
 
 
-def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool):
+def _deferred_fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
     """`_fit` with the input checks returned instead of raised, and the solve's result
     left to the caller: `(curve, failed, index, unsolved)`, `_INPUT_CHECKS[index]` the
     first failed check where `failed`, `unsolved` where the solve did not converge.
@@ -2138,27 +2213,27 @@ def _deferred_fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool
         preds.append(pred)
         return x
 
-    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, check)
+    times, keys, v0, v1, turns = _checked_inputs(times, keys, v0, v1, turns, check)
     preds = jnp.stack(preds)
     failed = jnp.any(preds)
     # Bad input: the solve runs on harmless data (one step) and its result is not
     # returned, where `error_if` would have stopped the program.
     times = jnp.where(failed, jnp.arange(keys.shape[0], dtype=times.dtype), times)
     keys = jnp.where(failed, jnp.asarray([1.0, 0.0, 0.0, 0.0], keys.dtype), keys)
-    v0, v1 = (jnp.where(failed, 0.0, v) for v in (v0, v1))
-    curve = _solved(times, keys, mask, v0, v1, solver, max_steps)
+    v0, v1, turns = (jnp.where(failed, 0.0, v) for v in (v0, v1, turns))
+    curve = _solved(times, keys, mask, v0, v1, turns, solver, max_steps)
     unsolved = curve.result != optx.RESULTS.successful
     return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
 
 
-def _failure_messages(failed, index, times, keys, v0, v1) -> tuple[str, ...]:
+def _failure_messages(failed, index, times, keys, v0, v1, turns) -> tuple[str, ...]:
     """`_INPUT_CHECKS`, the failed check naming the first entry that fails it wherever
     the values can be read: in an eager call, and under one eager `jax.vmap` (then in
     the first member that fails the check the batch reports, the largest `index` of
     its members, as `equinox.branched_error_if` picks it)."""
-    values = (failed, index, times, keys, v0, v1)
+    values = (failed, index, times, keys, v0, v1, turns)
     if not any(isinstance(x, jax.core.Tracer) for x in values):
-        return _where_inputs_fail(int(index), times, keys, v0, v1)
+        return _where_inputs_fail(int(index), times, keys, v0, v1, turns)
     trace = _eager_trace(cpu_only=False)
     if trace is None or not isinstance(failed, jax.core.Tracer):
         return _INPUT_CHECKS  # inside other transformations: the plain messages
@@ -2177,17 +2252,24 @@ def _failure_messages(failed, index, times, keys, v0, v1) -> tuple[str, ...]:
     return _where_inputs_fail(check, *member_values, member=member)
 
 
-def _where_inputs_fail(check: int, times, keys, v0, v1, member=None) -> tuple[str, ...]:
+def _where_inputs_fail(check: int, times, keys, v0, v1, turns, member=None) -> tuple[str, ...]:
     """`_INPUT_CHECKS` with the failed one, `check`, naming the first entry that fails
-    it (`where_inputs_fail`; the velocity checks give the velocity), and the batch's
-    `member` where given."""
+    it (`where_inputs_fail`; the velocity checks give the velocity, the turns' check the
+    first bad turn and its key step), and the batch's `member` where given."""
     messages = list(_INPUT_CHECKS)
     keys_checks = len(input_checks())  # `check_times_keys`' come first
     if check < keys_checks:
         messages[check] = where_inputs_fail(check, times, keys, member=member)
-    else:
+    elif check < keys_checks + 2:
         name, v = (("start_velocity", v0), ("end_velocity", v1))[check - keys_checks]
         messages[check] = in_member(f"{messages[check][:-1]}: {name} = {_entry(v)}.", member)
+    else:
+        turns = np.asarray(turns)
+        i = int(np.flatnonzero(~np.asarray(_turns_valid(keys, turns)))[0])
+        d = np.asarray(_key_deltas(unflip(jnp.asarray(keys))))[i]
+        step = float(np.sqrt(d @ d))
+        where = f"turns[{i}] = {_entry(turns[i])} on the step of {step:.3g} rad from key {i}"
+        messages[check] = in_member(f"{messages[check][:-1]}: {where}.", member)
     return tuple(messages)
 
 
@@ -2196,32 +2278,46 @@ def _maybe(flag: Array) -> bool:
     return isinstance(flag, jax.core.Tracer) or bool(flag)
 
 
-def _checked_inputs(times, keys, v0, v1, check):
+def _checked_inputs(times, keys, v0, v1, turns, check):
     """The run-time checks of the fit's inputs, by `check(x, pred, message)`."""
     times, keys = check_times_keys(times, keys, check=check)
     v0 = check(v0, ~jnp.all(jnp.isfinite(v0)), _INPUT_CHECKS[3])
     v1 = check(v1, ~jnp.all(jnp.isfinite(v1)), _INPUT_CHECKS[4])
-    return times, keys, v0, v1
+    turns = check(turns, ~jnp.all(_turns_valid(keys, turns)), _INPUT_CHECKS[5])
+    return times, keys, v0, v1, turns
+
+
+def _turns_valid(keys: Array, turns: Array) -> Array:
+    """Per segment, whether its entry of `turns` can be fitted: one of `TURNS`, and
+    where not 0, on a key step of at least `TURN_STEP` rad (whose axis the turn takes;
+    the one chart of a step `d - 4 pi d / |d|` nears `|r| = 2 pi` as `|d|` nears 0)."""
+    member = functools.reduce(jnp.logical_or, [turns == k for k in TURNS])
+    d = _key_deltas(unflip(keys))
+    step = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    return member & ((turns == 0) | (step >= TURN_STEP))
 
 
 @eqx.filter_jit
-def _fit(times, keys, mask, v0, v1, solver, max_steps: int, throw: bool) -> MinimalAcceleration:
+def _fit(
+    times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool
+) -> MinimalAcceleration:
     """The fit inside a caller's transformations: checks by `equinox.error_if`."""
-    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, eqx.error_if)
-    curve = _solved(times, keys, mask, v0, v1, solver, max_steps)
+    times, keys, v0, v1, turns = _checked_inputs(times, keys, v0, v1, turns, eqx.error_if)
+    curve = _solved(times, keys, mask, v0, v1, turns, solver, max_steps)
     if throw:
         curve = _raise_unsolved(curve, curve.result != optx.RESULTS.successful, solver)
     return curve
 
 
 @compiled
-def _fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
+def _fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int):
     """`fit_minimal_acceleration(..., pieces=pieces)`: checks by `equinox.error_if`,
     the result reported; `masks`: `_end_mask` of the keys and of keys and knots."""
     from ._pieces import fit_in_pieces  # it builds on this module
 
-    times, keys, v0, v1 = _checked_inputs(times, keys, v0, v1, eqx.error_if)
-    return fit_in_pieces(times, unflip(keys), masks, v0, v1, solver, max_steps, pieces)
+    times, keys, v0, v1, turns = _checked_inputs(times, keys, v0, v1, turns, eqx.error_if)
+    keys = unflip(keys)
+    return fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
 
 
 def _thrown(curve: MinimalAcceleration, unsolved, solver, max_steps) -> MinimalAcceleration:
@@ -2296,9 +2392,9 @@ def _(axis_size, in_batched, tree):
 # Its own jit, so that the eager fit's program (`_deferred_fit`) and fits inside a
 # caller's jit (`_fit`) share its trace (~1 s at 10 keys) where a process has both.
 @eqx.filter_jit
-def _solved(times, keys, mask, v0, v1, solver, max_steps: int) -> MinimalAcceleration:
+def _solved(times, keys, mask, v0, v1, turns, solver, max_steps: int) -> MinimalAcceleration:
     """The fit of checked inputs; its result reported, never raised."""
-    problem = _problem_of(times, keys, mask, v0, v1)
+    problem = _problem_of(times, keys, mask, v0, v1, turns)
     y0 = problem.effective(_warm_start(problem))
 
     # Solve on values only; derivatives come from `_implicit` (the implicit function
@@ -2318,16 +2414,18 @@ def _fixed_unknowns(keys: Array, mask: Array, v0: Array, v1: Array) -> Array:
     return jnp.where(mask, fixed, 0.0)
 
 
-def _problem_of(times, keys, mask, v0, v1) -> _Problem:
-    """The fit's problem: the keys unflipped, the clamped ends' unknowns pinned."""
-    keys = unflip(keys)
-    return _Problem(times, keys, mask, _fixed_unknowns(keys, mask, v0, v1))
+def _problem_of(times, keys, mask, v0, v1, turns) -> _Problem:
+    """The fit's problem: the keys unflipped and turned by `turns` (`_turned`), the
+    clamped ends' unknowns pinned."""
+    keys, around = _turned(unflip(keys), turns)
+    return _Problem(times, keys, mask, _fixed_unknowns(keys, mask, v0, v1), around)
 
 
 def _curve_of(problem: _Problem, x: Array, result, stats) -> MinimalAcceleration:
     """The curve of `problem`'s solution `x`, carrying its implicit derivative."""
     times, keys = problem.times, problem.keys
-    x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed)
+    around = jax.lax.stop_gradient(problem.around)
+    x = _implicit(jax.lax.stop_gradient(x), times, keys, problem.mask, problem.fixed, around)
     x = problem.effective(x)
     return MinimalAcceleration(
         times,

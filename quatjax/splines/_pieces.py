@@ -65,6 +65,7 @@ from ._minimal import (
     _segment_hessian,
     _solve_members,
     _solved,
+    _turned,
     _unknown_scale,
     _warm_start,
 )
@@ -295,9 +296,10 @@ def _implicit_knots_jvp(pieces, primals, tangents):
     return inner, _mul(inner, half)
 
 
-def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
+def fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int):
     """The fit of checked, unflipped inputs with `pieces` pieces per key interval; its
-    result reported, never raised. `masks`: the pinned unknowns (`_minimal._end_mask`)
+    result reported, never raised. `turns`: the one-chart fit's (`_minimal._turned`),
+    which the start follows. `masks`: the pinned unknowns (`_minimal._end_mask`)
     of the fit through the keys and of the one through keys and knots. `solver` solves
     the two fits the joint solve starts from; `max_steps` limits each solve. `stats`:
     the joint solve's, with `num_start_steps`, the steps of the fit through keys and
@@ -311,8 +313,11 @@ def fit_in_pieces(times, keys, masks, v0, v1, solver, max_steps, pieces: int):
     # The nodes are the one-chart fit's rotations at the knots' times, as that curve
     # runs (not unflipped: where it turns past 180 degrees within a piece, the start
     # keeps its path).
-    t, at, k, w0, w1 = jax.lax.stop_gradient((times, t_all, keys, v0, v1))
-    plain = _solved(t, k, masks[0], w0, w1, solver, max_steps)
+    # `keys` with the signs of the turned path (`_turned`: odd turns end on `-q_i+1`),
+    # as the one-chart fit's knots follow it
+    keys = _turned(keys, jax.lax.stop_gradient(turns))[0]
+    t, at, k, w0, w1, k_i = jax.lax.stop_gradient((times, t_all, keys, v0, v1, turns))
+    plain = _solved(t, k, masks[0], w0, w1, k_i, solver, max_steps)
     nodes = _node_rotations(k, plain(at[:-1].reshape(n - 1, pieces)[:, 1:]))
     start = _Problem(at, nodes, mask, _fixed_unknowns(nodes, mask, w0, w1))
     x0 = start.effective(_warm_start(start))
