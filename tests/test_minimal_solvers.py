@@ -125,7 +125,9 @@ def test_vmap_over_no_key_sets():
 
 
 def test_gradients_by_implicit_differentiation_match_differences():
-    """Directional derivatives along random directions in keys, times and start velocity."""
+    """Directional derivatives along random directions in keys, times and start velocity,
+    with every interval the shorter way and with one turned (`turns`: data, so the same
+    compiled gradient serves every winding)."""
     times, keys = walk(5, 70, seed=7)
     w = jnp.asarray([0.3, -0.2, 0.5, 0.1])
     # a tight solve, so that the differences measure the derivative, not the tolerance:
@@ -133,8 +135,8 @@ def test_gradients_by_implicit_differentiation_match_differences():
     # ended ~1e-11 from the optimum, differently for each perturbed input)
     solver = qs.BlockNewton(rtol=1e-13, atol=1e-13)
 
-    def fitted(k, tm, v0):
-        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0, solver=solver)
+    def fitted(k, tm, v0, turns):
+        c = qs.fit_minimal_acceleration(tm, k, start_velocity=v0, solver=solver, turns=turns)
         return jnp.sum(c(jnp.asarray([0.7, 2.2])) * w) + 1e-3 * qs.energy(c)
 
     # jitted as the docstring advises, with the options that compile the fit faster
@@ -143,20 +145,30 @@ def test_gradients_by_implicit_differentiation_match_differences():
     grad = jit_with_options(jax.grad(fitted, argnums=(0, 1, 2)))
     v0 = jnp.asarray([0.1, 0.2, -0.3])
     args = (jnp.asarray(keys), jnp.asarray(times), v0)
-    grads = grad(*args)
-    rng = np.random.default_rng(0)
-    # Five-point differences at h = 1e-3 (truncation ~h^4) agree to 2e-12 to 8e-12
-    # relative for all three argument groups (measured); with the Levenberg-Marquardt
-    # solve above they had carried 3e-9 to 1.3e-6 of solver noise.
-    h = 1e-3
-    for i in range(3):
-        d = rng.normal(size=args[i].shape)
+    for turns in ([0.0, 0, 0, 0], [0.0, -1, 0, 0], [0.0, 0, -2, 0]):
+        turns = jnp.asarray(turns)
+        grads = grad(*args, turns)
+        rng = np.random.default_rng(0)
+        # Five-point differences at h = 1e-3 (truncation ~h^4) agree to 2e-12 to 8e-12
+        # relative for all three argument groups (measured, the shorter way); with the
+        # Levenberg-Marquardt solve above they had carried 3e-9 to 1.3e-6 of solver noise.
+        h = 1e-3
+        for i in range(3):
+            d = rng.normal(size=args[i].shape)
 
-        def at(s, i=i, d=d):
-            return sample(*[a + s * d if j == i else a for j, a in enumerate(args)])
+            def at(s, i=i, d=d, turns=turns):
+                return sample(*[a + s * d if j == i else a for j, a in enumerate(args)], turns)
 
-        fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
-        np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=1e-9, atol=1e-12)
+            fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
+            # Around S^3 (-2, the chart's rotation vector up to 5.7 rad) the tight solve
+            # ends ~1e-10 from where it ends for the perturbed inputs (in the sampled
+            # value): the differences scattered by 1e-8 to 5e-8 (relative) in the keys'
+            # direction and 3e-7 to 3.6e-6 in the times' from h = 4e-3 to 2.5e-4, of
+            # either sign and growing as h shrank (noise, not truncation), while forward
+            # and reverse mode agreed to 3e-15 and 2e-13 (measured).
+            rtol = 1e-5 if turns[2] == -2 else 1e-9
+            err = f"turns {turns}, argument {i}"
+            np.testing.assert_allclose(np.sum(grads[i] * d), fd, rtol=rtol, atol=1e-12, err_msg=err)
 
 
 def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):

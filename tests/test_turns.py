@@ -120,29 +120,6 @@ def test_turns_in_float32():
     assert abs(j32 - j64) < 1e-4 * j64, (j32, j64)
 
 
-def _sampled(r, k):
-    keys = qj.multiply(jnp.asarray(KEYS), qj.from_rotvec(r))
-    curve = qs.fit_minimal_acceleration(TIMES, keys, turns=_turns(k))
-    t = jnp.linspace(TIMES[0], TIMES[-1], 9)[1:-1]
-    weights = jnp.asarray(np.random.default_rng(0).normal(size=(7, 4)))
-    return qs.energy(curve) + jnp.sum(curve(t) * weights)
-
-
-@pytest.mark.parametrize("k", [-2, -1])
-def test_gradients_through_turns_agree_with_central_differences(k):
-    tangent = jnp.asarray(np.random.default_rng(3).normal(size=(6, 3)))
-    point = jnp.zeros((6, 3))
-    grad = jax.grad(_sampled)(point, k)
-    _, forward = jax.jvp(lambda r: _sampled(r, k), (point,), (tangent,))
-    reverse = float(jnp.sum(grad * tangent))
-    eps = 1e-4
-    central = float(_sampled(point + eps * tangent, k) - _sampled(point - eps * tangent, k))
-    central /= 2 * eps
-    assert np.isfinite(reverse)
-    assert abs(reverse - float(forward)) < 1e-10 * abs(central), (reverse, forward)
-    assert abs(reverse - central) < 1e-6 * abs(central), (reverse, central)
-
-
 def test_bad_turns():
     with pytest.raises(ValueError, match=r"`turns` must have shape \(5,\), one entry per key"):
         qs.fit_minimal_acceleration(TIMES, KEYS, turns=np.zeros(6))

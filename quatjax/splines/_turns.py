@@ -63,8 +63,8 @@ def search_turns(
     - `trial_steps`: the solver's step limit in the trials (a vmapped fit runs as many
       steps as its slowest member; a trial that has not converged is not kept).
     - `**fit_kwargs`: passed to every fit (`start_velocity`, `end_velocity`, `solver`,
-      `max_steps`, `pieces`); the search fits with `throw=False` and keeps converged fits
-      only.
+      `max_steps`, `pieces`); the search fits with `throw=False` (bad input still
+      raises) and keeps converged fits only (an unsolved default fit is no bound).
 
     **Returns:** `(turns, curve)`: the winding found `(n - 1,)` and its fit.
     """
@@ -90,11 +90,12 @@ def search_turns(
         kwargs = {**fit_kwargs, **limit}
         return fit_minimal_acceleration(times, keys, turns=turns, throw=throw, **kwargs)
 
-    curve = fit(None)  # the shorter way: raises on bad input, as the fit does
+    curve = fit(None, throw=False)  # the shorter way: raises on bad input, as the fit does
     dtype = curve.keys.dtype
     n = np.shape(times)[0]
     turns = np.zeros((n - 1,), dtype)
-    best = float(energy(curve))
+    solved = bool(curve.result == optx.RESULTS.successful)
+    best = float(energy(curve)) if solved else np.inf
     steps = np.asarray(_key_deltas(unflip(jnp.asarray(keys, dtype))))
     turnable = np.sqrt(np.sum(steps * steps, axis=-1)) >= TURN_STEP
 
