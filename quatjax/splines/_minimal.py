@@ -1570,8 +1570,10 @@ def _implicit_jvp(primals, tangents):
 class MinimalAcceleration(AbstractCurve):
     """The interpolating curve of least angular acceleration; see `fit_minimal_acceleration`.
 
-    **Fields:** `times`, `keys`; `bases` `(n-1, 4)`: each segment's chart, the midpoint
-    `q_i Exp(delta_i / 2)` of its key step `delta_i = Log(q_i^-1 q_i+1)`; `coefficients`
+    **Fields:** `times`, `keys` (signs continuous along the curve: after an interval
+    turned the other way round, `turns = -1`, the keys' signs flip); `bases` `(n-1, 4)`:
+    each segment's chart, the midpoint `q_i Exp(delta_i / 2)` of its key step `delta_i =
+    Log(q_i^-1 q_i+1)` (turned where `turns` asks); `coefficients`
     `(n-1, 9, 3)`: `r(u)` per segment in that chart, `q = bases_i Exp(r(u))` (rotation
     vector, power basis, `r(0) = -delta_i / 2`, `r(1) = delta_i / 2`); `velocities`,
     `accelerations` `(n, 3)`: body angular velocity and acceleration at the keys;
