@@ -5,7 +5,10 @@ The energy is not convex in the winding: on the long-interval walk (seed 3, inte
 gives `J` 183.99, the other way round (`turns = -1`) 72.19 and once around S^3 the
 other way (`turns = -2`) 109.91. The default takes the shorter step on every interval
 and finds the optimum of that winding; these tests check that a given winding is
-fitted as asked and to its own optimum.
+fitted as asked and to its own optimum, and that `search_turns` stops where no single
+interval's turn lowers `J`. (Gradients through turned fits: `test_minimal_solvers.py`;
+`pieces=4` started turned: `test_pieces.py`; turns in the eager fit's windows:
+`test_newton.py`.)
 """
 
 import equinox as eqx
