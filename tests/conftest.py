@@ -96,7 +96,7 @@ def pytest_unconfigure(config):
 # the tutorials ran last: the tests alone took 705 s for 1260 worker-seconds, where
 # 630 s would have been balanced). Worker-seconds of one run (2-core machine):
 # test_pieces ~260 (its fits in pieces compile in 25-45 s each, a gradient ~90 s), the fit
-# files and test_splines 140-160 each, test_turns ~90, test_sharding 72, the tutorials
+# files and test_splines 140-160 each, test_turns ~70, test_sharding 72, the tutorials
 # 9-88, the other tests 0-59; a file not named here runs after these.
 LONGEST_FIRST = (
     "tests/test_pieces.py",
