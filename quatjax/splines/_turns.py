@@ -26,8 +26,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from ._curve import energy, unflip
-from ._minimal import TURN_STEP, TURNS, MinimalAcceleration, _key_deltas, fit_minimal_acceleration
+from ._curve import energy
+from ._minimal import TURNS, MinimalAcceleration, _turns_valid, fit_minimal_acceleration
 
 
 def search_turns(
@@ -96,8 +96,8 @@ def search_turns(
     turns = np.zeros((n - 1,), dtype)
     solved = bool(curve.result == optx.RESULTS.successful)
     best = float(energy(curve)) if solved else np.inf
-    steps = np.asarray(_key_deltas(unflip(jnp.asarray(keys, dtype))))
-    turnable = np.sqrt(np.sum(steps * steps, axis=-1)) >= TURN_STEP
+    # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
+    turnable = np.asarray(_turns_valid(jnp.asarray(keys, dtype), jnp.full((n - 1,), -1, dtype)))
 
     def trial_fits(t):
         limit = {"max_steps": trial_steps}
