@@ -236,10 +236,10 @@ def test_eager_fit_program_is_found_again_by_the_persistent_cache(caplog):
 
     times, keys = walk(6, 80, seed=3)  # the shapes of the options test above
     args = (jnp.asarray(times), jnp.asarray(keys), np.zeros((6, _minimal.BLOCK), bool))
-    args += (jnp.zeros(3), jnp.zeros(3), jnp.zeros(5), None, 256, True)
+    args += (jnp.zeros(3), jnp.zeros(3), jnp.zeros(5), None, 256)
     eager = _minimal._top_level_fit(jax.default_backend()).program.lower(*args).as_text()
     assert "callback" not in eager
-    assert "callback" in _minimal._fit.lower(*args).as_text()  # error_if inside a jit
+    assert "callback" in _minimal._fit.lower(*args, True).as_text()  # error_if inside a jit
     if not jax.config.jax_compilation_cache_dir:
         pytest.skip("no persistent compilation cache (the suite's conftest sets one)")
     first = qs.fit_minimal_acceleration(times, keys)  # compiled here, or loaded
@@ -251,6 +251,13 @@ def test_eager_fit_program_is_found_again_by_the_persistent_cache(caplog):
     hits = [r.getMessage() for r in caplog.records if "cache hit" in r.getMessage()]
     assert any("_deferred_fit" in m for m in hits), hits  # loaded, not compiled
     np.testing.assert_array_equal(again.coefficients, first.coefficients)
+    # `throw` is applied after the program: `throw=False` runs the same one, untraced
+    caplog.clear()
+    with jax.log_compiles(), caplog.at_level("WARNING", logger="jax._src.dispatch"):
+        unthrown = qs.fit_minimal_acceleration(times, keys, throw=False)
+    traced = [r.getMessage() for r in caplog.records if "_deferred_fit" in r.getMessage()]
+    assert not traced, traced
+    np.testing.assert_array_equal(unthrown.coefficients, first.coefficients)
     # bad input still raises after the program, with the check's message
     with pytest.raises(eqx.EquinoxRuntimeError, match="`keys` must be non-zero"):
         qs.fit_minimal_acceleration(times, np.zeros((6, 4)))

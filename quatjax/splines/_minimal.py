@@ -1886,12 +1886,12 @@ def _top_level_fit(backend: str):
     options = compiler_options(backend)
     jit_options = {"compiler_options": options} if options else {}
     program = eqx.filter_jit(_deferred_fit, **jit_options)
-    in_axes = (0, 0, None, 0, 0, 0, None, None, None)
+    in_axes = (0, 0, None, 0, 0, 0, None, None)
     batched = eqx.filter_jit(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), **jit_options)
 
     def fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
         curve, failed, index, unsolved = _on_cores(
-            program, batched, (times, keys, v0, v1, turns), (mask, solver, max_steps, throw)
+            program, batched, (times, keys, v0, v1, turns), (mask, solver, max_steps)
         )
         # The checks the program made, raised here by `equinox` (so that `EQX_ON_ERROR`
         # applies as inside a program and a vmapped batch raises if any member failed).
@@ -1942,7 +1942,7 @@ _SEEN_LOCK = threading.Lock()
 
 
 def _on_cores(program, batched, data: tuple, fixed: tuple):
-    """`program(times, keys, mask, v0, v1, turns, solver, max_steps, throw)` with `data =
+    """`program(times, keys, mask, v0, v1, turns, solver, max_steps)` with `data =
     (times, keys, v0, v1, turns)` and `fixed` the rest; under one eager `jax.vmap` on CPU
     with at least `2 CHUNK` segments in all, the batch in equal parts on up to one thread
     per core (`QUATJAX_FIT_THREADS` caps the threads, 1 for none); one eager fit of at
@@ -1963,7 +1963,7 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
     compiler options.)
     """
     times, keys, v0, v1, turns = data
-    mask, solver, max_steps, throw = fixed
+    mask, solver, max_steps = fixed
     trace, arrays, workers = _eager_trace(), None, 0
     if trace is not None and jnp.ndim(keys) == 2:  # keys: one member's, (n, 4)
         size = trace.axis_data.size
@@ -1974,7 +1974,7 @@ def _on_cores(program, batched, data: tuple, fixed: tuple):
         parts = _parts_of_one_fit(trace, data, solver)
         if parts >= 2:
             return _in_parts(program, data, fixed, parts)
-        return program(times, keys, mask, v0, v1, turns, solver, max_steps, throw)
+        return program(times, keys, mask, v0, v1, turns, solver, max_steps)
     from jax._src import core
     from jax._src.interpreters import batching
 
@@ -1988,7 +1988,7 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
     """`batched` on `workers` equal parts of `arrays` `(B, ...)`, each in its own thread:
     `(dynamic, static)`, the outputs' array leaves concatenated back in order and the
     rest (`stats["max_steps"]`, the result's type)."""
-    mask, solver, max_steps, throw = fixed
+    mask, solver, max_steps = fixed
     total = arrays[0].shape[0]
     size = -(-total // workers)
     arrays = [_repeat_last(a, size * workers) for a in arrays]
@@ -1997,7 +1997,7 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
         t, k, v0, v1, turns = (a[i * size : (i + 1) * size] for a in arrays)
         # waited for in its thread: dispatched without waiting, the parts queue on the
         # device one after another (measured: no faster than one part)
-        out = batched(t, k, mask, v0, v1, turns, solver, max_steps, throw)
+        out = batched(t, k, mask, v0, v1, turns, solver, max_steps)
         return jax.block_until_ready(out)
 
     # The first call of a part shape compiles: alone, so that the threads do not each
@@ -2007,7 +2007,6 @@ def _in_threads(batched, arrays: list, fixed: tuple, workers: int):
         mask.tobytes(),
         solver,
         max_steps,
-        throw,
     )
     outs = _run_in_threads(one, workers, key)
     parts = [eqx.partition(o, eqx.is_array) for o in outs]
@@ -2100,7 +2099,7 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
     walk; 1e-13 at 60 degrees) and equal keys (signs aligned across windows).
     """
     times, keys, v0, v1, turns = (np.asarray(a) for a in data)
-    mask, solver, max_steps, throw = fixed
+    mask, solver, max_steps = fixed
     n = keys.shape[0]
     size, starts, glues = _part_layout(n, parts)
     rest = np.zeros_like(v0)
@@ -2112,17 +2111,16 @@ def _in_parts(program, data: tuple, fixed: tuple, parts: int):
         window[-1] = mask[-1] if last else window[-1]
         a, b = (v0 if j == 0 else rest), (v1 if last else rest)
         window_data = (times[s : s + size], keys[s : s + size], window, a, b)
-        out = program(*window_data, turns[s : s + size - 1], solver, max_steps, throw)
+        out = program(*window_data, turns[s : s + size - 1], solver, max_steps)
         return jax.block_until_ready(out)
 
     key = ("parts", size, times.dtype, keys.dtype, v0.dtype, v1.dtype, turns.dtype, max_steps)
-    key += (throw,)
     outs = _run_in_threads(one, parts, key)
     failed = [bool(o[1]) for o in outs]
     unsolved = [bool(o[3]) for o in outs]
     curve, agree = _glued([o[0] for o in outs], starts, glues, unsolved)
     if not (agree or any(failed) or any(unsolved)):
-        return program(*data[:2], mask, *data[2:], solver, max_steps, throw)
+        return program(*data[:2], mask, *data[2:], solver, max_steps)
     # the first failed check in `_INPUT_CHECKS`' order, as one program reports it
     index = min((int(o[2]) for o, f in zip(outs, failed, strict=True) if f), default=0)
     return (
@@ -2196,10 +2194,13 @@ _INPUT_CHECKS = (
 _JAXOPT_FAILED = "The jaxopt solver did not converge: the energy gradient is not zero."
 
 
-def _deferred_fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
+def _deferred_fit(times, keys, mask, v0, v1, turns, solver, max_steps: int):
     """`_fit` with the input checks returned instead of raised, and the solve's result
     left to the caller: `(curve, failed, index, unsolved)`, `_INPUT_CHECKS[index]` the
     first failed check where `failed`, `unsolved` where the solve did not converge.
+    `throw` is the caller's (`_thrown`), not the program's: eager fits with `throw=True`
+    and `throw=False` share one compiled program (as a static argument, it had compiled
+    the same program twice, ~5 s each at 10 keys).
 
     `equinox.error_if` raises through a host callback, whose address is part of the
     compiled program: JAX's persistent compilation cache (`jax_compilation_cache_dir`)
