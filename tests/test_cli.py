@@ -165,16 +165,17 @@ def test_other_errors_exit_2(tmp_path, monkeypatch, capsys):
 
 
 def test_pieces(tmp_path, monkeypatch, capsys):
-    """`--pieces 4`: the fit with free knots, its energy the library's, through the keys."""
+    """`--pieces 4`: the fit with free knots, its energy the library's, through the keys.
+
+    The keys of `tests/test_pieces.py` (150-degree steps beside a long interval, where
+    the fit in pieces moves on from one chart's curve), in its shapes: the fit's program,
+    without host callbacks, then comes from the run's persistent compilation cache
+    wherever that file compiled it first (~35-50 s to compile)."""
     from quatjax import splines as qs
 
-    axes = np.random.default_rng(3).normal(size=(3, 3))
-    steps = R.from_rotvec(np.radians(150) * axes / np.linalg.norm(axes, axis=-1, keepdims=True))
-    rots = [R.identity()]
-    for step in steps:  # 150-degree steps
-        rots.append(rots[-1] * step)
-    q = np.roll(R.concatenate(rots).as_quat(), 1, axis=-1)  # w, x, y, z
-    times = np.array([0.0, 0.4, 2.0, 2.4])  # a long interval between short ones
+    from .test_splines import walk
+
+    times, q = walk(6, 150, seed=3)
     rows = [f"{t},{a},{b},{c},{d}" for t, (a, b, c, d) in zip(times, q, strict=True)]
     lines = ["t,w,x,y,z", *rows]
     (tmp_path / "k.csv").write_text("\n".join(lines) + "\n")
@@ -185,6 +186,9 @@ def test_pieces(tmp_path, monkeypatch, capsys):
     printed = float(out.split("energy J = ")[1].split()[0])
     curve = qs.fit_minimal_acceleration(times, q, pieces=4)
     assert abs(printed - float(qs.energy(curve))) < 1e-5 * printed, (printed, out)
+    # the samples are the library curve's (which passes through the keys: test_pieces.py)
     _, s = read_samples(tmp_path / "k_fit.csv")
-    rows = np.round(times * 10).astype(int)
-    np.testing.assert_allclose(np.abs(np.sum(s[rows, 1:5] * q, -1)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(s[0, 0], times[0])
+    np.testing.assert_allclose(np.diff(s[:, 0]), 0.1, atol=1e-9)
+    ref = np.asarray(curve(s[:, 0]))
+    np.testing.assert_allclose(np.abs(np.sum(s[:, 1:5] * ref, -1)), 1.0, atol=1e-9)

@@ -1,5 +1,7 @@
 """The fit in pieces (`pieces=m`): free knots between the keys, one chart per piece."""
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -137,6 +139,13 @@ def test_pieces_check_their_inputs_and_report_their_solve():
     assert curve.result != optx.RESULTS.successful
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=0`"):
         qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0)
+    # The eager program raises its checks after it returns, so it has no host callbacks,
+    # which JAX's persistent compilation cache would not keep (the suite's cache,
+    # `tests/conftest.py`, or the caller's): it is kept, for new processes to load.
+    folder = jax.config.jax_compilation_cache_dir
+    if folder and os.path.isdir(folder):
+        kept = os.listdir(folder)
+        assert any(f.startswith("jit__deferred_pieces-") for f in kept), kept
 
 
 def _sampled(r, times, velocity=None):

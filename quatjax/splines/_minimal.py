@@ -1843,14 +1843,17 @@ def fit_minimal_acceleration(
     turns = _turns_argument(turns, max(n, 2), dtype)
     if _is_jaxopt(solver):
         solver = _ByFields(solver)
+    alone = _compiled_on_its_own()
     if pieces > 1:
         masks = (mask, _end_mask(max(pieces * (n - 1) + 1, 2), clamp))
-        curve = _fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
+        args = (times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
+        if alone:
+            return _top_level_pieces(jax.default_backend())(*args, throw)
+        curve = _fit_in_pieces(*args)
         unsolved = curve.result != optx.RESULTS.successful
         # (the result is the joint solve's, a `BlockNewton` of its own: `_pieces`)
         return _thrown(curve, unsolved, None, max_steps) if throw else curve
     args = (times, keys, mask, v0, v1, turns, solver, max_steps, throw)
-    alone = _compiled_on_its_own()
     return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
 
 
@@ -1890,21 +1893,47 @@ def _top_level_fit(backend: str):
     batched = eqx.filter_jit(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), **jit_options)
 
     def fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
-        curve, failed, index, unsolved = _on_cores(
-            program, batched, (times, keys, v0, v1, turns), (mask, solver, max_steps)
-        )
-        # The checks the program made, raised here by `equinox` (so that `EQX_ON_ERROR`
-        # applies as inside a program and a vmapped batch raises if any member failed).
-        # Where nothing failed, a plain eager call only reads two flags: the eager
-        # `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
-        # without, and 1.8-1.9 ms with the checks inside the program).
-        if _maybe(failed):
-            messages = _failure_messages(failed, index, times, keys, v0, v1, turns)
-            curve = _branched_error_if(curve, failed, index, messages)
-        return _thrown(curve, unsolved, solver, max_steps) if throw else curve
+        data = (times, keys, v0, v1, turns)
+        out = _on_cores(program, batched, data, (mask, solver, max_steps))
+        return _raised(*out, data, solver, max_steps, throw)
 
     fit.program, fit.compiler_options = program, options
     return fit
+
+
+@functools.cache
+def _top_level_pieces(backend: str):
+    """The fit in pieces as one program compiled with `compiler_options(backend)`, its
+    run-time checks raised after it returns (`_deferred_pieces`), as `_top_level_fit`
+    does for the plain fit: without host callbacks, JAX's persistent compilation cache
+    finds its program again in a new process (the first fit of 6 keys in 4 pieces
+    compiles for ~35-50 s on a 2-core machine)."""
+    options = compiler_options(backend)
+    jit_options = {"compiler_options": options} if options else {}
+    program = eqx.filter_jit(_deferred_pieces, **jit_options)
+
+    def fit(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int, throw: bool):
+        out = program(times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
+        # (the result is the joint solve's, a `BlockNewton` of its own: `_pieces`)
+        return _raised(*out, (times, keys, v0, v1, turns), None, max_steps, throw)
+
+    fit.program = program
+    return fit
+
+
+def _raised(curve, failed, index, unsolved, data: tuple, solver, max_steps, throw: bool):
+    """The outputs of a deferred program (`_deferred_fit`, `_deferred_pieces`) on `data
+    = (times, keys, v0, v1, turns)`: `curve`, with the checks the program made raised
+    here by `equinox` (so that `EQX_ON_ERROR` applies as inside a program and a vmapped
+    batch raises if any member failed), and where `throw`, an unsolved fit.
+
+    Where nothing failed, a plain eager call only reads two flags: the eager
+    `error_if`s took ~1 ms per call (a 10-key fit 2.9-3.1 ms with them, 1.9-2.0 ms
+    without, and 1.8-1.9 ms with the checks inside the program)."""
+    if _maybe(failed):
+        messages = _failure_messages(failed, index, *data)
+        curve = _branched_error_if(curve, failed, index, messages)
+    return _thrown(curve, unsolved, solver, max_steps) if throw else curve
 
 
 def _cores() -> int:
@@ -2209,6 +2238,29 @@ def _deferred_fit(times, keys, mask, v0, v1, turns, solver, max_steps: int):
     0.8-1 s, lowering 0.35-0.5 s, loading 0.4-0.6 s) against 4.5-6.8 s compiling, at
     several moments of a 2-core machine (`benchmarks/splines.py --only process`).
     """
+    failed, index, (times, keys, v0, v1, turns) = _deferred_checks(times, keys, v0, v1, turns)
+    curve = _solved(times, keys, mask, v0, v1, turns, solver, max_steps)
+    unsolved = curve.result != optx.RESULTS.successful
+    return curve, failed, index, unsolved
+
+
+def _deferred_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int):
+    """`_fit_in_pieces` with the input checks returned instead of raised, as
+    `_deferred_fit`: `(curve, failed, index, unsolved)`."""
+    from ._pieces import fit_in_pieces  # it builds on this module
+
+    failed, index, (times, keys, v0, v1, turns) = _deferred_checks(times, keys, v0, v1, turns)
+    curve = fit_in_pieces(times, unflip(keys), masks, v0, v1, turns, solver, max_steps, pieces)
+    unsolved = curve.result != optx.RESULTS.successful
+    return curve, failed, index, unsolved
+
+
+def _deferred_checks(times, keys, v0, v1, turns):
+    """The fit's input checks (`_checked_inputs`), returned instead of raised: `(failed,
+    index, inputs)`, `_INPUT_CHECKS[index]` the first failed check where `failed`, and
+    the inputs checked, or where any check failed, harmless ones (times `0, 1, ...`,
+    identity keys, zero velocities and turns): the solve then runs on them (one step)
+    and its result is not returned, where `error_if` would have stopped the program."""
     preds = []
 
     def check(x, pred, message):
@@ -2219,14 +2271,10 @@ def _deferred_fit(times, keys, mask, v0, v1, turns, solver, max_steps: int):
     times, keys, v0, v1, turns = _checked_inputs(times, keys, v0, v1, turns, check)
     preds = jnp.stack(preds)
     failed = jnp.any(preds)
-    # Bad input: the solve runs on harmless data (one step) and its result is not
-    # returned, where `error_if` would have stopped the program.
     times = jnp.where(failed, jnp.arange(keys.shape[0], dtype=times.dtype), times)
     keys = jnp.where(failed, jnp.asarray([1.0, 0.0, 0.0, 0.0], keys.dtype), keys)
     v0, v1, turns = (jnp.where(failed, 0.0, v) for v in (v0, v1, turns))
-    curve = _solved(times, keys, mask, v0, v1, turns, solver, max_steps)
-    unsolved = curve.result != optx.RESULTS.successful
-    return curve, failed, jnp.argmax(preds).astype(jnp.int32), unsolved
+    return failed, jnp.argmax(preds).astype(jnp.int32), (times, keys, v0, v1, turns)
 
 
 def _failure_messages(failed, index, times, keys, v0, v1, turns) -> tuple[str, ...]:
@@ -2312,10 +2360,11 @@ def _fit(
     return curve
 
 
-@compiled
+@eqx.filter_jit
 def _fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int):
-    """`fit_minimal_acceleration(..., pieces=pieces)`: checks by `equinox.error_if`,
-    the result reported; `masks`: `_end_mask` of the keys and of keys and knots."""
+    """`fit_minimal_acceleration(..., pieces=pieces)` inside a caller's transformations:
+    checks by `equinox.error_if`, the result reported; `masks`: `_end_mask` of the keys
+    and of keys and knots."""
     from ._pieces import fit_in_pieces  # it builds on this module
 
     times, keys, v0, v1, turns = _checked_inputs(times, keys, v0, v1, turns, eqx.error_if)
