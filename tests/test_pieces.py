@@ -112,9 +112,12 @@ def test_pieces_in_float32():
     np.testing.assert_allclose(qj.distance(c32(t32), k32), 0.0, atol=1e-5)
 
 
-# The tests below share one shape (3 keys, 2 pieces), so that the eager fit compiles
-# once for them: a fit in pieces compiles in ~25-45 s, a gradient through it ~1 min.
-TIMES, KEYS = walk(3, 120, seed=1)
+# The tests below share the shape of the tests above (6 keys, 4 pieces, float64), so
+# that the eager fit compiles once for the file: a fit in pieces compiles in ~35-50 s
+# (the checks' tests had taken a shape of their own, 3 keys in 2 pieces: 112-118 s for
+# the test with its program and the `max_steps=0` one), a gradient through it ~1 min.
+TIMES, KEYS = walk(6, 120, seed=1)
+N, PIECES = len(TIMES), 4
 
 
 @pytest.mark.parametrize("pieces", [0, -1, True, 2.0, "4", None])
@@ -127,18 +130,19 @@ def test_pieces_check_their_inputs_and_report_their_solve():
     bad = KEYS.copy()
     bad[2, 1] = np.nan
     with pytest.raises(Exception, match="must be finite"):
-        qs.fit_minimal_acceleration(TIMES, bad, pieces=2)
+        qs.fit_minimal_acceleration(TIMES, bad, pieces=PIECES)
     with pytest.raises(Exception, match="strictly increasing"):
-        qs.fit_minimal_acceleration(TIMES[::-1], KEYS, pieces=2)
+        qs.fit_minimal_acceleration(TIMES[::-1], KEYS, pieces=PIECES)
     with pytest.raises(ValueError, match="same length"):
-        qs.fit_minimal_acceleration(TIMES[:2], KEYS, pieces=2)
+        qs.fit_minimal_acceleration(TIMES[:2], KEYS, pieces=PIECES)
     with pytest.raises(Exception, match="`end_velocity` must be finite"):
-        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, end_velocity=np.array([np.inf, 0, 0]))
+        inf = np.array([np.inf, 0, 0])
+        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=PIECES, end_velocity=inf)
     # a solve that did not converge: reported, and raised where `throw=True`
-    curve = qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0, throw=False)
+    curve = qs.fit_minimal_acceleration(TIMES, KEYS, pieces=PIECES, max_steps=0, throw=False)
     assert curve.result != optx.RESULTS.successful
     with pytest.raises(eqx.EquinoxRuntimeError, match=r"maximum number of steps \(`max_steps=0`"):
-        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=2, max_steps=0)
+        qs.fit_minimal_acceleration(TIMES, KEYS, pieces=PIECES, max_steps=0)
     # The eager program raises its checks after it returns, so it has no host callbacks,
     # which JAX's persistent compilation cache would not keep (the suite's cache,
     # `tests/conftest.py`, or the caller's): it is kept, for new processes to load.
@@ -152,27 +156,28 @@ def _sampled(r, times, velocity=None):
     """A scalar of the fit in pieces through `KEYS Exp(r)` at `times` (a clamped start
     where `velocity` is given): its `J` and a weighted sum of samples."""
     keys = qj.multiply(jnp.asarray(KEYS), qj.from_rotvec(r))
-    curve = qs.fit_minimal_acceleration(times, keys, pieces=2, start_velocity=velocity)
+    curve = qs.fit_minimal_acceleration(times, keys, pieces=PIECES, start_velocity=velocity)
     t = jnp.linspace(TIMES[0], TIMES[-1], 7)[1:-1]
-    weights = jnp.asarray(np.random.default_rng(0).normal(size=(5, 4)))
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=(5, 4)))  # the 5 samples'
     return qs.energy(curve) + jnp.sum(curve(t) * weights)
 
 
 def test_pieces_under_vmap_equal_the_eager_fits():
     """(Under `jit`: `test_pieces_gradients_agree_with_central_differences`.)"""
     rng = np.random.default_rng(5)
-    r = 0.3 * rng.normal(size=(2, 3, 3))
+    r = 0.3 * rng.normal(size=(2, N, 3))
     keys = np.asarray(qj.multiply(KEYS, qj.from_rotvec(r)))
-    eager = [qs.fit_minimal_acceleration(TIMES, k, pieces=2) for k in keys]
-    fit = lambda k: qs.fit_minimal_acceleration(TIMES, k, pieces=2)  # noqa: E731
+    eager = [qs.fit_minimal_acceleration(TIMES, k, pieces=PIECES) for k in keys]
+    fit = lambda k: qs.fit_minimal_acceleration(TIMES, k, pieces=PIECES)  # noqa: E731
     batched = eqx.filter_vmap(fit)(keys)
     # The joint Newton solve converges quadratically: measured, coefficients 3e-14 apart
-    # (XLA's defaults), 3.9e-11 with the test run's compiler options (`tests/conftest.py`).
+    # (XLA's defaults), 3.9e-11 with the test run's compiler options (`tests/conftest.py`),
+    # on 3 keys in 2 pieces, which the test took before it took the file's shape.
     close = dict(rtol=0.0, atol=1e-9)
     for i, c in enumerate(eager):
         np.testing.assert_allclose(batched.coefficients[i], c.coefficients, **close)
         np.testing.assert_allclose(batched.keys[i], c.keys, **close)
-        np.testing.assert_array_equal(batched.keys[i][::2], c.keys[::2])  # the keys
+        np.testing.assert_array_equal(batched.keys[i][::PIECES], c.keys[::PIECES])  # the keys
 
 
 def test_pieces_gradients_agree_with_central_differences():
@@ -180,11 +185,11 @@ def test_pieces_gradients_agree_with_central_differences():
     differences (the implicit derivative of the knots' optimum, `_implicit_knots`)."""
     rng = np.random.default_rng(2)
     tangent = (
-        jnp.asarray(rng.normal(size=(3, 3))),
-        jnp.asarray(0.1 * rng.normal(size=3)),
+        jnp.asarray(rng.normal(size=(N, 3))),
+        jnp.asarray(0.1 * rng.normal(size=N)),
         jnp.asarray(rng.normal(size=3)),
     )
-    point = (jnp.zeros((3, 3)), jnp.asarray(TIMES), jnp.asarray([0.5, -1.0, 2.0]))
+    point = (jnp.zeros((N, 3)), jnp.asarray(TIMES), jnp.asarray([0.5, -1.0, 2.0]))
 
     @jax.jit
     def both(*p):  # the value, forward and reverse mode from one linearisation: one compile
@@ -204,7 +209,8 @@ def test_pieces_gradients_agree_with_central_differences():
     # Reverse and forward mode differ by rounding; central differences by their
     # truncation, O(eps^2): measured 9.9e-7, 8.9e-8, 9.9e-9 and 7.8e-10 of the
     # derivative at steps 1e-3, 3e-4, 1e-4 and 3e-5 (when the knots were solved by BFGS
-    # to 1e-8, its tolerance had kept them at 0.3-9.6e-6 whatever the step).
+    # to 1e-8, its tolerance had kept them at 0.3-9.6e-6 whatever the step). Measured on
+    # 3 keys in 2 pieces, which the test took before it took the file's shape.
     assert abs(reverse - float(forward)) < 1e-10 * scale, (reverse, forward)
     assert abs(reverse - central) < 1e-7 * scale, (reverse, central)
 
