@@ -92,9 +92,10 @@ SCRIPT = textwrap.dedent(
             compiler_options=qs.compiler_options(),
         )
         args = (jax.device_put(times, shard), jax.device_put(keys, shard))
-        sharded = fit(*args)
+        compiled = fit.lower(*args).compile()  # once: `fit(*args)` would compile again
+        sharded = compiled(*args)
         # each device solves its own members: no gathering of the batch
-        gathers = fit.lower(*args).compile().as_text().count(" all-gather(")
+        gathers = compiled.as_text().count(" all-gather(")
         assert gathers == 0, (name, gathers)
         spec = sharded.sharding.spec
         assert isinstance(sharded.sharding, NamedSharding) and spec == P("batch"), (name, spec)
