@@ -1906,8 +1906,9 @@ def _top_level_pieces(backend: str):
     """The fit in pieces as one program compiled with `compiler_options(backend)`, its
     run-time checks raised after it returns (`_deferred_pieces`), as `_top_level_fit`
     does for the plain fit: without host callbacks, JAX's persistent compilation cache
-    finds its program again in a new process (the first fit of 6 keys in 4 pieces
-    compiles for ~35-50 s on a 2-core machine)."""
+    finds its program again in a new process (a new process's first fit of 6 keys in 4
+    pieces took 21.7 s from the cache against 54.9 s compiling, 2-core machine, the test
+    run's compiler flags; most of the rest is the trace, ~12 s, which no cache keeps)."""
     options = compiler_options(backend)
     jit_options = {"compiler_options": options} if options else {}
     program = eqx.filter_jit(_deferred_pieces, **jit_options)
