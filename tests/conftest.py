@@ -94,13 +94,14 @@ def pytest_unconfigure(config):
 # --no-loadscope-reorder`): the longest first, so that no long file starts last while
 # the other worker idles (in xdist's own order, by number of tests, the fit files and
 # the tutorials ran last: the tests alone took 705 s for 1260 worker-seconds, where
-# 630 s would have been balanced). Worker-seconds of one run (2-core machine):
-# test_pieces ~260 (its fits in pieces compile in 25-45 s each, a gradient ~90 s), the fit
-# files and test_splines 140-160 each, test_turns ~70, test_sharding 72, the tutorials
-# 9-88, the other tests 0-59; a file not named here runs after these.
+# 630 s would have been balanced). Worker-seconds of one run (2-core machine, 2280 in
+# all for 1176 s of wall time): test_newton ~470, test_pieces ~430 (its fits in pieces
+# compile in 35-50 s each, a gradient ~100 s), test_splines and the fit files 130-170
+# each, test_cli ~80, test_sharding ~80, test_turns ~60, the tutorials 17-90, the other
+# tests 0-45; a file not named here runs after these.
 LONGEST_FIRST = (
-    "tests/test_pieces.py",
     "tests/test_newton.py",
+    "tests/test_pieces.py",
     "tests/test_splines.py",
     "tests/test_minimal.py",
     "tests/test_minimal_solvers.py",
