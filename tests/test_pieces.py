@@ -178,6 +178,12 @@ def test_pieces_under_vmap_equal_the_eager_fits():
         np.testing.assert_allclose(batched.coefficients[i], c.coefficients, **close)
         np.testing.assert_allclose(batched.keys[i], c.keys, **close)
         np.testing.assert_array_equal(batched.keys[i][::PIECES], c.keys[::PIECES])  # the keys
+    # a bad member: its check raised after the program, naming the member (the same
+    # compiled program: bad keys are data)
+    keys = keys.copy()
+    keys[1, 3] = 0.0
+    with pytest.raises(eqx.EquinoxRuntimeError, match="in member 1 of the vmapped batch"):
+        eqx.filter_vmap(fit)(keys)
 
 
 def test_pieces_gradients_agree_with_central_differences():
