@@ -95,6 +95,12 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
     return dict(_accepted_options(backend or jax.default_backend()))
 
 
+def jit_with_options(fn, options: dict[str, Any]):
+    """`fn` as one program (`equinox.filter_jit`) compiled with XLA `options`
+    (`compiler_options()`; none where empty): the eager fits' programs."""
+    return eqx.filter_jit(fn, compiler_options=options) if options else eqx.filter_jit(fn)
+
+
 def compiled(fn):
     """`fn` as one compiled program (`equinox.filter_jit`): with `compiler_options()`
     where it is compiled on its own (eagerly, or under eager `jax.vmap`s), inlined

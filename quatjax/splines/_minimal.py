@@ -105,6 +105,7 @@ from ._compile import (
     _eager_trace,
     compiled,
     compiler_options,
+    jit_with_options,
 )
 from ._curve import (
     AbstractCurve,
@@ -1887,10 +1888,9 @@ def _top_level_fit(backend: str):
     checks raised after it returns (`_deferred_fit`); under one eager `jax.vmap` on CPU,
     large batches split over the cores (`_on_cores`)."""
     options = compiler_options(backend)
-    jit_options = {"compiler_options": options} if options else {}
-    program = eqx.filter_jit(_deferred_fit, **jit_options)
+    program = jit_with_options(_deferred_fit, options)
     in_axes = (0, 0, None, 0, 0, 0, None, None)
-    batched = eqx.filter_jit(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), **jit_options)
+    batched = jit_with_options(eqx.filter_vmap(_deferred_fit, in_axes=in_axes), options)
 
     def fit(times, keys, mask, v0, v1, turns, solver, max_steps: int, throw: bool):
         data = (times, keys, v0, v1, turns)
@@ -1909,9 +1909,7 @@ def _top_level_pieces(backend: str):
     finds its program again in a new process (a new process's first fit of 6 keys in 4
     pieces took 21.7 s from the cache against 54.9 s compiling, 2-core machine, the test
     run's compiler flags; most of the rest is the trace, ~12 s, which no cache keeps)."""
-    options = compiler_options(backend)
-    jit_options = {"compiler_options": options} if options else {}
-    program = eqx.filter_jit(_deferred_pieces, **jit_options)
+    program = jit_with_options(_deferred_pieces, compiler_options(backend))
 
     def fit(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int, throw: bool):
         out = program(times, keys, masks, v0, v1, turns, solver, max_steps, pieces)
