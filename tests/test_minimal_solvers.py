@@ -104,8 +104,9 @@ def test_vmap_and_filter_jit():
 
 def test_vmap_over_no_key_sets():
     """`jax.vmap` over an empty batch gives an empty batch of curves, eagerly, under
-    `jit` and nested (equinox's check of the solve's result reduces over the members,
-    which on none needs care); a batch of unsolved members still raises under `jit`."""
+    `jit` and nested, which prints (equinox's check of the solve's result reduces over
+    the members, which on none needs care); a batch of unsolved members still raises
+    under `jit`."""
     fit = qs.fit_minimal_acceleration
     times, keys = np.zeros((0, 6)), np.zeros((0, 6, 4))
     for f in (jax.vmap(fit), jax.jit(jax.vmap(fit))):
@@ -115,6 +116,8 @@ def test_vmap_over_no_key_sets():
         assert solved.shape == (0,) and c.stats["num_steps"].shape == (0,)
         samples = jax.vmap(lambda c: c(jnp.linspace(0.0, 5.0, 3)))(c)
         assert samples.shape == (0, 3, 4)
+        # printed (equinox's repr of a batch of `RESULTS` raises on none)
+        assert "result=optimistix._solution.RESULTS<none: shape (0,)>" in repr(c), repr(c)
     nested = jax.vmap(jax.vmap(fit))(np.zeros((3, 0, 6)), np.zeros((3, 0, 6, 4)))
     assert nested.keys.shape == (3, 0, 6, 4)
     times, keys = (np.stack(a) for a in zip(walk(6, 80, seed=1), walk(6, 80, seed=2), strict=True))

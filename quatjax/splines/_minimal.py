@@ -1568,6 +1568,17 @@ def _implicit_jvp(primals, tangents):
     return x, dx
 
 
+class _NoResults:
+    """How `MinimalAcceleration.__repr__` shows the result of a batch of no fits."""
+
+    def __init__(self, result, shape: tuple[int, ...]):
+        kind = getattr(result, "_enumeration", type(result))
+        self.text = f"{kind.__module__}.{kind.__qualname__}<none: shape {shape}>"
+
+    def __repr__(self) -> str:
+        return self.text
+
+
 class MinimalAcceleration(AbstractCurve):
     """The interpolating curve of least angular acceleration; see `fit_minimal_acceleration`.
 
@@ -1597,6 +1608,16 @@ class MinimalAcceleration(AbstractCurve):
     def _segment(self, i, u):
         r, _, _ = _poly(self.coefficients[i], u)
         return _mul(self.bases[i], _exp_rv(r))
+
+    def __repr__(self) -> str:
+        # equinox prints a batch of `RESULTS` by mapping each entry to its message with
+        # `np.vectorize`, which raises on a batch of none (`jax.vmap` over no key
+        # sets): such a batch's result is shown by its shape instead.
+        value = getattr(self.result, "_value", None)
+        if isinstance(value, np.ndarray | jax.Array) and 0 in np.shape(value):
+            shown = eqx.tree_at(lambda c: c.result, self, _NoResults(self.result, np.shape(value)))
+            return eqx.tree_pformat(shown)
+        return super().__repr__()
 
     def _body_rates(self, t: Array) -> tuple[Array, Array, Array]:
         """`q`, body `omega` and `omega'` at `t` in closed form (`_so3.body_rates`).
