@@ -223,9 +223,9 @@ def test_pieces_gradients_agree_with_central_differences():
 
 def test_joint_derivatives_equal_automatic_differentiation():
     """The joint problem's per-segment gradient and Hessian in closed form (with the
-    chain through the knots' turns) against `jax.hessian` of the segment's energy, at
-    random unknowns, turns and intervals (the entries in `h` alone are left out: the
-    joint problem does not use them)."""
+    chain through the knots' turns) against `jax.grad` of the segment's energy and its
+    `jax.jacfwd`, at random unknowns, turns and intervals (the entries in `h` alone are
+    left out: the joint problem does not use them)."""
     rng = np.random.default_rng(4)
     count = 3
     u = jnp.asarray(0.4 * rng.normal(size=(count + 1, pc.NODE)))
@@ -234,10 +234,19 @@ def test_joint_derivatives_equal_automatic_differentiation():
     value, grad, hess = jax.jit(pc._segment_derivatives)(u, nodes, h)
     energy = pc._segment_energy_at
     args = (pc._segment_inputs_at(u, h), nodes[:-1], nodes[1:])
-    # the references jitted (eager, op by op, the test took 53 s alone against 46)
-    np.testing.assert_allclose(value, jax.jit(jax.vmap(energy))(*args), rtol=1e-13)
-    ref_grad = jax.jit(jax.vmap(jax.grad(energy)))(*args)
-    ref_hess = jax.jit(jax.vmap(jax.hessian(energy)))(*args)
+
+    def references(a, left, right):  # the energy, `jax.grad` and its `jax.jacfwd`
+        def grad(a):
+            g = jax.grad(energy)(a, left, right)
+            return g, g
+
+        hess, g = jax.jacfwd(grad, has_aux=True)(a)
+        return energy(a, left, right), g, hess
+
+    # the references as one jitted program (eager, op by op, the test took 53 s alone
+    # against 46; three programs, one each, 24-26 s against 17-19 s for the references)
+    ref_value, ref_grad, ref_hess = jax.jit(jax.vmap(references))(*args)
+    np.testing.assert_allclose(value, ref_value, rtol=1e-13)
     # (measured: 6e-16 and 4e-16 of the largest entry)
     tol = 1e-12 * float(jnp.abs(ref_grad).max())
     np.testing.assert_allclose(grad[:, :-1], ref_grad[:, :-1], rtol=0.0, atol=tol)

@@ -120,7 +120,7 @@ def _segment_inputs_at(u: Array, h: Array) -> Array:
 def _segment_energy_at(a: Array, left: Array, right: Array) -> Array:
     """One segment's `E = |res|^2 / 2` at its inputs `a` `(A,)`, its nodes' rotations
     `left`, `right` turned (`_step_between`): the definition that `_segment_derivatives`
-    differentiates in closed form (and the tests by `jax.hessian`)."""
+    differentiates in closed form (and the tests by automatic differentiation)."""
     delta = _step_between(a[BLOCK + 6 : BLOCK + 12], left, right)
     z = jnp.concatenate([a[: BLOCK + 6], delta, a[-1:]])
     return 0.5 * jnp.sum(_one_segment(z) ** 2)
