@@ -1,6 +1,7 @@
 """The `quatjax` command line.
 
-    quatjax fit [KEYFRAMES] [--method ...] [--rate HZ] [--out FILE] [--plot FILE]
+    quatjax fit [KEYFRAMES] [--method ...] [--pieces M] [--search-turns] [--rate HZ]
+                [--out FILE] [--plot FILE] ...
 
 Input is read and checked (NumPy only) before JAX starts, so a bad file is
 reported at once with exit status 2 and nothing is written. Outputs are written
@@ -116,6 +117,35 @@ def _use_cache(folder: str) -> None:
     except ImportError:
         return
     jax.config.update("jax_compilation_cache_max_size", 512 * 2**20)
+
+
+def _search_all(times, keys, progress: bool, pieces: int = 1):
+    """The minimal-acceleration fit of every row of `keys` `(joints, n, 4)` on the
+    winding that `search_turns` finds for it, one row at a time (each search runs its
+    own vmapped fits): `(curves, turns (joints, n-1), J of the shorter way (joints,))`."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import optimistix as optx
+
+    from . import splines as qs
+
+    t = jnp.asarray(times)
+    bar = _Progress(keys.shape[0], "searching the ways round", progress and keys.shape[0] > 1)
+    curves, turns, shorter = [], [], []
+    for k in keys:
+        k = jnp.asarray(k)
+        found, curve = qs.search_turns(t, k, pieces=pieces)
+        if curve.result != optx.RESULTS.successful:
+            # not converged on the winding found: the fit's own error (`throw=True`)
+            qs.fit_minimal_acceleration(t, k, turns=found, pieces=pieces)
+        default = qs.fit_minimal_acceleration(t, k, pieces=pieces, throw=False)
+        curves.append(eqx.tree_at(lambda c: c.stats, curve, {}))  # as `_fit_all`'s
+        turns.append(np.asarray(found))
+        shorter.append(float(qs.energy(default)))
+        bar.update()
+    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *curves)
+    return stacked, np.stack(turns), np.asarray(shorter)
 
 
 def _fit_all(times, keys, method: str, progress: bool, pieces: int = 1):
@@ -251,6 +281,8 @@ def fit_command(args: argparse.Namespace) -> int:
         return _fail(f"--pieces must be a positive integer, got {args.pieces}")
     if args.pieces > 1 and args.method != "minimal":
         return _fail(f"--pieces applies to --method minimal, not {args.method}")
+    if args.search_turns and args.method != "minimal":
+        return _fail(f"--search-turns applies to --method minimal, not {args.method}")
     try:
         times, keys, names = read_keyframes(source, args.joint)
     except KeyframeError as err:
@@ -281,7 +313,10 @@ def fit_command(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     t0 = time.perf_counter()
-    curves = _fit_all(times, keys, args.method, not args.quiet, args.pieces)
+    if args.search_turns:
+        curves, turns, shorter = _search_all(times, keys, not args.quiet, args.pieces)
+    else:
+        curves = _fit_all(times, keys, args.method, not args.quiet, args.pieces)
     rate = args.rate if args.rate is not None else (100.0 if len(times) < 100 else None)
     if rate is None:  # dense key sets (motion capture): sample at the key rate
         rate = (len(times) - 1) / (times[-1] - times[0])
@@ -301,6 +336,8 @@ def fit_command(args: argparse.Namespace) -> int:
               f"{float(times[-1] - times[0]):.3g} s")  # fmt: skip
         pieces = f", {args.pieces} pieces per interval" if args.pieces > 1 else ""
         print(f"method: {args.method}{pieces}")
+        if args.search_turns:
+            print(_turns_report(turns, shorter, energy, names))
         if len(names) == 1:
             print(f"energy J = {float(energy[0]):.6g} rad^2/s^3")
             print(f"max angular speed = {float(speed[0]):.4g} rad/s")
@@ -315,6 +352,25 @@ def fit_command(args: argparse.Namespace) -> int:
         if plot is not None:
             print(f"wrote plot to {plot}")
     return 0
+
+
+def _turns_report(turns, shorter, energy, names) -> str:
+    """What `--search-turns` changed: the turned intervals, and `J` before and after."""
+    ways = {-1: "the other way round", -2: "once around S^3"}
+    if len(names) == 1:
+        turned = [f"interval {i} {ways[int(w)]}" for i, w in enumerate(turns[0]) if w != 0]
+        if not turned:
+            return "ways round: every interval the shorter way (no turn lowers J)"
+        return (
+            f"ways round: {', '.join(turned)} (J {shorter[0]:.6g} with every interval "
+            f"the shorter way)"
+        )
+    moved = np.any(turns != 0, axis=1)
+    return (
+        f"ways round: {int(np.sum(turns != 0))} interval(s) turned in {int(moved.sum())} "
+        f"of {len(names)} curves (J in all {float(shorter.sum()):.6g} with every interval "
+        f"the shorter way, {float(energy.sum()):.6g} turned)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -351,6 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="M",
         help="minimal only: M pieces per key interval at free knots, for keys the curve "
         "spins around between (4 reaches the optimum there; ~5-30x the time; default 1)",
+    )
+    fit.add_argument(
+        "--search-turns",
+        action="store_true",
+        help="minimal only: search the ways round between the keys (the other way, once "
+        "around S^3) for lower J (search_turns; for tens to a few hundred keys)",
     )
     fit.add_argument("--out", metavar="FILE", help="samples CSV (default: <input>_fit.csv)")
     fit.add_argument("--plot", metavar="FILE", help="PNG plot (default: <input>_fit.png)")

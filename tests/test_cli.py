@@ -192,3 +192,45 @@ def test_pieces(tmp_path, monkeypatch, capsys):
     np.testing.assert_allclose(np.diff(s[:, 0]), 0.1, atol=1e-9)
     ref = np.asarray(curve(s[:, 0]))
     np.testing.assert_allclose(np.abs(np.sum(s[:, 1:5] * ref, -1)), 1.0, atol=1e-9)
+
+
+def test_search_turns(tmp_path, monkeypatch, capsys):
+    """`--search-turns`: each curve on the winding that `search_turns` finds, reported
+    with `J` the shorter way round. The keys of `tests/test_turns.py` (interval 2 turned
+    the other way round: `J` 183.99 -> 72.19), in its shapes (its compiled programs)."""
+    import quatjax as qj
+    from quatjax import splines as qs
+    from quatjax._cli import _search_all, _turns_report
+
+    from .test_turns import KEYS, TIMES, _turns
+
+    rows = [f"{t},{a},{b},{c},{d}" for t, (a, b, c, d) in zip(TIMES, KEYS, strict=True)]
+    (tmp_path / "k.csv").write_text("\n".join(["t,w,x,y,z", *rows]) + "\n")
+    args = ["fit", "k.csv", "--search-turns", "--rate", "10", "--no-plot", "--no-cache"]
+    code, out, err = run_here(args, tmp_path, monkeypatch, capsys)
+    assert code == 0, err
+    assert "ways round: interval 2 the other way round (J 183.986 with every" in out, out
+    printed = float(out.split("energy J = ")[1].split()[0])
+    found, curve = qs.search_turns(TIMES, KEYS)
+    np.testing.assert_array_equal(found, _turns(-1))
+    assert abs(printed - float(qs.energy(curve))) < 1e-5 * printed, (printed, out)
+    _, s = read_samples(tmp_path / "k_fit.csv")  # the turned curve's samples
+    ref = np.asarray(curve(s[:, 0]))
+    np.testing.assert_allclose(np.abs(np.sum(s[:, 1:5] * ref, -1)), 1.0, atol=1e-9)
+    # several curves, each searched alone: one turned, one kept the shorter way (small
+    # steps about one axis), and the report's sums
+    slow = np.cumsum(np.full((6, 1), 0.3), axis=0) * np.array([[0.0, 0.0, 1.0]])
+    keys = np.stack([KEYS, np.asarray(qj.from_rotvec(slow))])
+    curves, turns, shorter = _search_all(TIMES, keys, progress=False)
+    np.testing.assert_array_equal(turns, np.stack([_turns(-1), np.zeros(5)]))
+    np.testing.assert_allclose(curves.coefficients[0], curve.coefficients, atol=1e-12)
+    energies = np.asarray(
+        [float(qs.energy(c)) for c in (curve, qs.fit_minimal_acceleration(TIMES, keys[1]))]
+    )
+    report = _turns_report(turns, shorter, energies, ["a", "b"])
+    assert report.startswith("ways round: 1 interval(s) turned in 1 of 2 curves"), report
+    assert _turns_report(turns[1:], shorter[1:], energies[1:], ["b"]).endswith("no turn lowers J)")
+    # for the minimal fit only
+    args = ["fit", "k.csv", "--search-turns", "--method", "squad", "--no-plot"]
+    code, _, err = run_here(args, tmp_path, monkeypatch, capsys)
+    assert code == 2 and "--search-turns applies to --method minimal" in err, err
