@@ -209,6 +209,17 @@ def batch_data(batch: int, n: int):
     return np.stack([d[0] for d in data]), np.stack([d[1] for d in data])
 
 
+def random_batch_data(batch: int, n: int):
+    """Key sets of uniformly random rotations at unit intervals: steps of 72, 131 and 171
+    degrees at their 10th, 50th and 90th percentiles, where the minimal-acceleration fit
+    needs more Newton steps and Hessians than on the 60-degree walks (SciPy's fixed 10
+    iterations cost the same on both)."""
+    q = np.random.default_rng(7).normal(size=(batch, n, 4))
+    return np.broadcast_to(np.arange(float(n)), (batch, n)).copy(), q / np.linalg.norm(
+        q, axis=-1, keepdims=True
+    )
+
+
 def scipy_loop(times, keys):
     for i in range(times.shape[0]):
         RotationSpline(times[i], Rotation.from_quat(keys[i], scalar_first=True))
@@ -263,6 +274,23 @@ def bench_batch(batch: int, n: int):
     out["eager_first_s"] = time.perf_counter() - t0
     fns["eager"] = lambda: jax.block_until_ready(eager(tj, kj))
     out.update(batch_rounds(fns, BATCH_ROUNDS))
+    # the same on uniformly random rotations (large steps), in rounds of their own: the
+    # one jitted vmap and the eager call against SciPy's loop on those keys
+    rt, rk = random_batch_data(batch, n)
+    rtj, rkj = jnp.asarray(rt), jnp.asarray(rk)
+    jitted = jax.jit(variants["vmap"], compiler_options=qs.compiler_options())
+    compiled = jitted.lower(rtj, rkj).compile()
+    jax.block_until_ready(eager(rtj, rkj))  # its first call
+    large = {
+        "scipy": lambda: scipy_loop(rt, rk),
+        "vmap": lambda: jax.block_until_ready(compiled(rtj, rkj)),
+        "eager": lambda: jax.block_until_ready(eager(rtj, rkj)),
+    }
+    for name, (t, k) in (("walk", (tj, kj)), ("random", (rtj, rkj))):
+        stats = jax.vmap(qs.fit_minimal_acceleration)(t, k).stats
+        out[f"{name}_steps_median"] = float(np.median(np.asarray(stats["num_steps"])))
+        out[f"{name}_hessians_median"] = float(np.median(np.asarray(stats["num_hessians"])))
+    out.update({f"random_{k}": v for k, v in batch_rounds(large, BATCH_ROUNDS).items()})
     if jax.default_backend() == "cpu":
         devices = max(d for d in range(1, cpu_cores() + 1) if batch % d == 0)
         if devices > 1:
@@ -610,7 +638,8 @@ def markdown(results) -> str:
         )
     b = results["batch"]
     out.append(
-        f"\nBatch: {b['batch']} curves x {b['n']} keys against a Python loop of SciPy "
+        f"\nBatch: {b['batch']} curves x {b['n']} keys (60-degree walks) against a Python "
+        "loop of SciPy "
         f"({b['scipy_loop_s']:.2f} s; medians of {BATCH_ROUNDS} alternating rounds, the "
         "ratios the medians of the rounds' ratios): one vmapped fit (its solves in chunks of ~1024 "
         f"segments) {b['vmap_s']:.2f} s "
@@ -637,6 +666,18 @@ def markdown(results) -> str:
             f"{b['sharded_scipy_loop_s']:.2f} s), {b['sharded_s']:.2f} s (compile "
             f"{b['sharded_compile_s']:.1f} s, {b['sharded_speedup']:.2f}x)"
             if "sharded_s" in b
+            else ""
+        )
+        + (
+            f". On uniformly random rotations (steps of 131 degrees at the median; "
+            f"{b['random_steps_median']:.0f} Newton steps and "
+            f"{b['random_hessians_median']:.0f} Hessians at the median, against "
+            f"{b['walk_steps_median']:.0f} and {b['walk_hessians_median']:.0f} on the walks), "
+            f"in rounds of their own: SciPy's loop {b['random_scipy_loop_s']:.2f} "
+            f"s, the one vmapped fit {b['random_vmap_s']:.2f} s "
+            f"({b['random_vmap_speedup']:.2f}x), the eager call {b['random_eager_s']:.2f} s "
+            f"({b['random_eager_speedup']:.2f}x)"
+            if "random_vmap_s" in b
             else ""
         )
         + ".\n"
