@@ -1928,8 +1928,9 @@ def _top_level_pieces(backend: str):
     run-time checks raised after it returns (`_deferred_pieces`), as `_top_level_fit`
     does for the plain fit: without host callbacks, JAX's persistent compilation cache
     finds its program again in a new process (a new process's first fit of 6 keys in 4
-    pieces took 21.7 s from the cache against 54.9 s compiling, 2-core machine, the test
-    run's compiler flags; most of the rest is the trace, ~12 s, which no cache keeps)."""
+    pieces took 12.8-15.3 s from the cache against 33.8 s compiling, 2-core machine, the
+    test run's compiler flags; most of the rest is the trace and lowering, ~8 s of
+    process time, which no cache keeps)."""
     program = jit_with_options(_deferred_pieces, compiler_options(backend))
 
     def fit(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: int, throw: bool):

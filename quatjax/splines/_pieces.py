@@ -244,7 +244,7 @@ def _joint_solver(dtype) -> BlockNewton:
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _implicit_knots(pieces, inner, x, hess, times, keys, v0, v1, mask):
+def _implicit_knots(pieces, inner, x, times, keys, v0, v1, mask):
     """The identity on the knots `inner` `(n-1, m-1, 4)` of the fit in pieces, carrying
     their derivative w.r.t. `times`, `keys` (unit, unflipped) and the end velocities.
 
@@ -260,20 +260,27 @@ def _implicit_knots(pieces, inner, x, hess, times, keys, v0, v1, mask):
     of 2 keys in 2 pieces compiled in 61 s against 146 s there; `lineax.GMRES` for its
     solve, matrix-free, 260 s).
 
-    `hess` is an input, computed by the caller: a program without derivatives drops it
-    (dead code), and one with them traces `_segment_derivatives` once beside the solve's.
+    The segments' Hessians are computed here, in the rule, which a program without
+    derivatives never traces. (As an input computed by the caller they were dead code
+    there, dropped by XLA but traced and lowered: the eager program of 6 keys in 4
+    pieces lowered in 11.0-14.4 s of process time against 7.4-8.5 s now.)
     """
     return inner
 
 
 @_implicit_knots.defjvp
 def _implicit_knots_jvp(pieces, primals, tangents):
-    inner, x, hess, times, keys, v0, v1, mask = primals
-    _, _, _, dtimes, dkeys, dv0, dv1, _ = tangents
+    inner, x, times, keys, v0, v1, mask = primals
+    _, _, dtimes, dkeys, dv0, dv1, _ = tangents
     dtype = x.dtype
     count = x.shape[0]
     pinned = _pinned_turns(mask, pieces)
     free = (~pinned).astype(dtype)
+    # the segments' Hessians at the joint solution (its nodes: the turns there are zero),
+    # on stopped values, as the solve's
+    u = jnp.concatenate([x, jnp.zeros((count, 3), dtype)], axis=1)
+    nodes, h = _node_rotations(keys, inner), jnp.diff(_knot_times(times, pieces))
+    hess = _segment_derivatives(*jax.lax.stop_gradient((u, nodes, h)))[2]
 
     dh = jnp.diff(_knot_times(dtimes, pieces))
 
@@ -338,8 +345,7 @@ def fit_in_pieces(times, keys, masks, v0, v1, turns, solver, max_steps, pieces: 
     # the curve of the joint solution, carrying the derivatives through the knots
     # (`_implicit_knots`) and through the fit (`_implicit`)
     inner = knots[:-1].reshape(n - 1, pieces, 4)[:, 1:]
-    hess = _segment_derivatives(jnp.concatenate([x, zeros], 1), knots, joint.h)[2]
-    inner = _implicit_knots(pieces, inner, x, hess, times, keys, v0, v1, mask)
+    inner = _implicit_knots(pieces, inner, x, times, keys, v0, v1, mask)
     nodes = _node_rotations(keys, inner)
     problem = _Problem(t_all, nodes, mask, _fixed_unknowns(nodes, mask, v0, v1))
     stats = dict(sol.stats, num_start_steps=start_stats["num_steps"])
