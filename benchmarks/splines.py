@@ -210,14 +210,19 @@ def batch_data(batch: int, n: int):
 
 
 def random_batch_data(batch: int, n: int):
-    """Key sets of uniformly random rotations at unit intervals: steps of 72, 131 and 171
-    degrees at their 10th, 50th and 90th percentiles, where the minimal-acceleration fit
-    needs more Newton steps and Hessians than on the 60-degree walks (SciPy's fixed 10
-    iterations cost the same on both)."""
+    """Key sets of uniformly random rotations at unit intervals: steps of 73, 132 and 171
+    degrees at their 10th, 50th and 90th percentiles (`median_step_degrees`), where the
+    minimal-acceleration fit needs more Hessians than on the 60-degree walks."""
     q = np.random.default_rng(7).normal(size=(batch, n, 4))
     return np.broadcast_to(np.arange(float(n)), (batch, n)).copy(), q / np.linalg.norm(
         q, axis=-1, keepdims=True
     )
+
+
+def median_step_degrees(keys) -> float:
+    """The median angle between consecutive keys `(..., n, 4)`, in degrees."""
+    dots = np.abs(np.sum(keys[..., 1:, :] * keys[..., :-1, :], axis=-1))
+    return float(np.degrees(2.0 * np.arccos(np.minimum(np.median(dots), 1.0))))
 
 
 def scipy_loop(times, keys):
@@ -669,7 +674,9 @@ def markdown(results) -> str:
             else ""
         )
         + (
-            f". On uniformly random rotations (steps of 131 degrees at the median; "
+            ". On uniformly random rotations (steps of "
+            f"{median_step_degrees(random_batch_data(b['batch'], b['n'])[1]):.0f} degrees at "
+            "the median; "
             f"{b['random_steps_median']:.0f} Newton steps and "
             f"{b['random_hessians_median']:.0f} Hessians at the median, against "
             f"{b['walk_steps_median']:.0f} and {b['walk_hessians_median']:.0f} on the walks), "
