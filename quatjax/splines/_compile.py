@@ -110,7 +110,7 @@ def compiled(fn):
     @functools.cache
     def alone(backend: str):
         options = compiler_options(backend)
-        return eqx.filter_jit(fn, compiler_options=options) if options else plain
+        return jit_with_options(fn, options) if options else plain
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
