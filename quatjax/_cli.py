@@ -139,7 +139,11 @@ def _search_all(times, keys, progress: bool, pieces: int = 1):
         if curve.result != optx.RESULTS.successful:
             # not converged on the winding found: the fit's own error (`throw=True`)
             qs.fit_minimal_acceleration(t, k, turns=found, pieces=pieces)
-        default = qs.fit_minimal_acceleration(t, k, pieces=pieces, throw=False)
+        # the shorter way's `J`: the search's curve where it turned nothing, else a fit
+        # (whose compiled program the search ran first)
+        default = curve
+        if np.any(np.asarray(found) != 0):
+            default = qs.fit_minimal_acceleration(t, k, pieces=pieces, throw=False)
         curves.append(eqx.tree_at(lambda c: c.stats, curve, {}))  # as `_fit_all`'s
         turns.append(np.asarray(found))
         shorter.append(float(qs.energy(default)))
