@@ -256,7 +256,7 @@ def test_bad_input():
     for solver, dtype in [(plain, jnp.float64), (optx.BFGS(rtol=1e-8, atol=1e-8), jnp.float32)]:
         curve = eqx.tree_at(lambda curve: curve.keys, c, c.keys.astype(dtype))
         tol = "1e-08" if dtype == jnp.float64 else "0.0001"
-        want = f"BlockNewton(rtol={tol}, atol={tol}, careful=True, relax=True)` (more accurate"
+        want = f"BlockNewton(rtol={tol}, atol={tol}, careful=True, relax=True, reuse=0.5)` (more"
         assert want in m._unsolved_message(curve, 1, solver)
     # another result: optimistix's message, then the steps taken
     other = eqx.tree_at(lambda curve: curve.result, c, optx.RESULTS.nonlinear_divergence)

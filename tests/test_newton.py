@@ -1071,14 +1071,16 @@ def test_relaxed_chord_step_solves_its_right_hand_side():
 
 def test_relaxed_chord_steps_reach_the_same_curve():
     """The default solver relaxes its chord steps (`relax=True`): on a walk of 150-degree
-    steps it takes fewer steps than without (10 against 19, measured; over 40 walks of
-    90-175 degree steps 309 against 330) and ends where Newton at every step does; on the
-    small convex problem both reach its minimum."""
-    assert qs.default_solver(jnp.float64).relax
+    steps it takes fewer steps than without (measured, with the default's `reuse=0.5`: 12
+    against 20; with `reuse=0.1` 10 against 19, and over 40 walks of 90-175 degree steps
+    309 against 330) and ends where Newton at every step does; on the small convex
+    problem both reach its minimum."""
+    default = qs.default_solver(jnp.float64)
+    assert default.relax
     times, keys = walk(N_KEYS, 150, seed=15)
     relaxed = qs.fit_minimal_acceleration(times, keys)
     plain = qs.fit_minimal_acceleration(
-        times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True)
+        times, keys, solver=qs.BlockNewton(rtol=1e-8, atol=1e-8, careful=True, reuse=default.reuse)
     )
     assert int(relaxed.stats["num_steps"]) < int(plain.stats["num_steps"])
     _assert_at_newtons_limit(relaxed, times, keys, careful=True)

@@ -1725,7 +1725,9 @@ def default_solver(dtype) -> BlockNewton:
     `BlockNewton`: damped Newton steps on the block-tridiagonal Hessian of `J`
     (`_segment_hessian`), each an O(n) block Thomas solve, in a Levenberg-Marquardt
     trust region, and chord steps that keep the last Hessian and its factorisation
-    while the gradient contracts ten-fold per step; `careful=True`: a solve's first
+    while the gradient contracts by at least half per step (`reuse=0.5`, where
+    `BlockNewton`'s own default is ten-fold; its docstring has the measurements: large-step
+    fits in 0.65-0.81x the time, the same at 10-90 degrees); `careful=True`: a solve's first
     Hessian takes 7 nodes, and from its second on (or from its first rejected or poorly
     predicted step) the energy's 12, where `careful=False` takes 8 throughout
     (`BlockNewton`'s docstring: more of the solves with large key steps beside much
@@ -1734,7 +1736,7 @@ def default_solver(dtype) -> BlockNewton:
     1 (`BlockNewton`'s docstring: fewer steps for the slower solves, one more of 32 hard
     sets converged). Build your own to change tolerances (`fit_minimal_acceleration`
     supplies its `hessian`), as `BlockNewton(rtol=..., atol=..., careful=True,
-    relax=True)` to keep the rest of the default.
+    relax=True, reuse=0.5)` to keep the rest of the default.
     """
     # Measured on walks of 10, 100 and 1000 keys with 10, 60, 150 and 175 degree
     # steps (12 key sets, tolerance 1e-8, steps including the first evaluation):
@@ -1759,7 +1761,9 @@ def default_solver(dtype) -> BlockNewton:
     # Tolerances on the step and the energy change: J converges quadratically, and
     # at 1e-8 it is at machine precision and the unknowns within ~1e-8 of the limit.
     tol = 1e-8 if dtype == jnp.float64 else 1e-4
-    return BlockNewton(rtol=tol, atol=tol, hessian=_newton_hessian, careful=True, relax=True)
+    return BlockNewton(
+        rtol=tol, atol=tol, hessian=_newton_hessian, careful=True, relax=True, reuse=0.5
+    )
 
 
 def fit_minimal_acceleration(
@@ -1787,9 +1791,9 @@ def fit_minimal_acceleration(
     - `start_velocity`, `end_velocity`: optional world-frame angular velocities
       (rad/s, `(3,)`) to clamp the ends to; a free end is "natural"
       (zero angular acceleration).
-    - `solver`: `None` (`default_solver`: `BlockNewton(..., careful=True, relax=True)`), any
-      optimistix root finder (applied to `grad J`), minimiser (to `J`) or
-      least-squares solver (to the residuals whose squares sum to `J`); or a jaxopt
+    - `solver`: `None` (`default_solver`: `BlockNewton(..., careful=True, relax=True,
+      reuse=0.5)`), any optimistix root finder (applied to `grad J`), minimiser (to
+      `J`) or least-squares solver (to the residuals whose squares sum to `J`); or a jaxopt
       solver instance built with `fun=None` / `residual_fun=None` (e.g.
       `jaxopt.LBFGS(fun=None)`, `jaxopt.LevenbergMarquardt(residual_fun=None)`),
       which quatjax fills in.
@@ -2414,9 +2418,9 @@ def _unsolved_message(curve: MinimalAcceleration, max_steps: int, solver=None) -
             tol = default_solver(curve.keys.dtype).rtol
             remedy = (
                 f"`solver=quatjax.splines.BlockNewton(rtol={tol:g}, atol={tol:g}, "
-                "careful=True, relax=True)` (more accurate Hessians for hard solves and "
-                "accelerated chord steps, as the default solver takes them) or a larger "
-                "`max_steps` may converge"
+                "careful=True, relax=True, reuse=0.5)` (more accurate Hessians for hard "
+                "solves and accelerated chord steps, as the default solver takes them) or "
+                "a larger `max_steps` may converge"
             )
         return (
             "The minimal-acceleration fit reached the maximum number of steps "

@@ -209,7 +209,27 @@ class BlockNewton(optx.AbstractMinimiser):
       spline energy at 1000 keys a Hessian costs ~5x a gradient; 0.1 took 116
       steps with 58 Hessians over the 12 walks of the fit's default solver
       (0.05: 113 / 62, 0.2: 135 / 64, Newton throughout: 91 / 91), 46 Hessians
-      once rejected steps stopped evaluating one.
+      once rejected steps stopped evaluating one. Those were plain chord steps; with
+      `careful` and `relax` (the fit's default solver), whose later Hessians cost ~2x
+      the first and whose chord steps converge faster, the fit takes 0.5. Measured
+      against 0.1 (walks of 100-10^4 keys at unit intervals, jitted fits, medians of 7
+      alternating rounds in one process): 150 and 175 degrees at 100 keys 0.67x and
+      0.74x the time (7 steps with 2 Hessians against 12 with 1; 20 / 10 against 20 /
+      7), at 1000 keys 0.70x and 0.65x (7 / 3 against 15 / 1; 21 / 11 against 30 / 6),
+      10^4 keys at 150 degrees 0.81x; 90 degrees the same steps. A vmapped batch of
+      1000 sets of 20 uniformly random rotations 0.77x (5.5 steps with 3.1 Hessians
+      per member against 7.8 with 1.8; 9 rounds), the 60-degree walks' batch the same
+      5 steps with 1 Hessian. Over the regimes (0.3 in brackets): the 12 walks of
+      10-1000 keys at 10-175 degrees 99 steps with 36 Hessians against 123 / 23 (106 /
+      27); 30 walks of 6 and 20 keys at 5-150 degrees at intervals `10^U(-2, 0)`, all
+      converged, 637 / 387 against 774 / 352 (689 / 361), one at another stationary
+      point (J 0.03% lower); 12 sets of 12 random rotations at intervals `exp(U(0, ln
+      100))` and 20 20-key walks of 150 degrees at `10^U(-2, 0)`, 2098 / 1429 against
+      2361 / 1294 (2474 / 1529), one of the 32 out of steps in both (a different one),
+      7 at other stationary points (J lower in 5, up to 47%, higher in 2, up to 0.34%).
+      On 11 sets of 20-1000 keys the rates end within 2.2e-10 of a 1e-13 Newton solve's,
+      relative to the largest (0.1: 2.7e-11): chord steps converge linearly, and their
+      last step leaves more of the tolerance.
 
     - `careful`: with `hessian` given, call it as `hessian(y, args, careful=flag)`,
       `flag` (traced) false for a solve's first Hessian and true from its second on, or
