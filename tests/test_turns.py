@@ -102,8 +102,13 @@ def test_turns_are_data_under_vmap_and_jit():
     ]
     fit = lambda k, t: qs.fit_minimal_acceleration(TIMES, k, turns=t)  # noqa: E731
     batched = eqx.filter_vmap(fit)(keys, turns)
+    # Members share their Hessian evaluations (`_newton._any_member`), so their iterates
+    # differ from the single fits' and they agree to the solver's tolerance (1e-8), not
+    # to rounding: measured 1.9e-9 of the largest coefficient with the default's chord
+    # steps kept while the gradient halves (`reuse=0.5`; within 1e-9 absolute with 0.1).
     for i, c in enumerate(eager):
-        np.testing.assert_allclose(batched.coefficients[i], c.coefficients, rtol=0, atol=1e-9)
+        scale = float(np.abs(c.coefficients).max())
+        np.testing.assert_allclose(batched.coefficients[i], c.coefficients, atol=1e-8 * scale)
     jitted = eqx.filter_jit(fit)(keys[0], turns[0])
     np.testing.assert_allclose(jitted.coefficients, eager[0].coefficients, rtol=0, atol=1e-9)
     # no turns and zero turns: one curve
