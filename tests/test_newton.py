@@ -1072,7 +1072,7 @@ def test_relaxed_chord_step_solves_its_right_hand_side():
 def test_relaxed_chord_steps_reach_the_same_curve():
     """The default solver relaxes its chord steps (`relax=True`): on a walk of 150-degree
     steps it takes fewer steps than without (measured, with the default's `reuse=0.5`: 12
-    against 20; with `reuse=0.1` 10 against 19, and over 40 walks of 90-175 degree steps
+    against 21; with `reuse=0.1` 10 against 19, and over 40 walks of 90-175 degree steps
     309 against 330) and ends where Newton at every step does; on the small convex
     problem both reach its minimum."""
     default = qs.default_solver(jnp.float64)

@@ -108,7 +108,9 @@ def test_turns_are_data_under_vmap_and_jit():
     # steps kept while the gradient halves (`reuse=0.5`; within 1e-9 absolute with 0.1).
     for i, c in enumerate(eager):
         scale = float(np.abs(c.coefficients).max())
-        np.testing.assert_allclose(batched.coefficients[i], c.coefficients, atol=1e-8 * scale)
+        np.testing.assert_allclose(
+            batched.coefficients[i], c.coefficients, rtol=0, atol=1e-8 * scale
+        )
     jitted = eqx.filter_jit(fit)(keys[0], turns[0])
     np.testing.assert_allclose(jitted.coefficients, eager[0].coefficients, rtol=0, atol=1e-9)
     # no turns and zero turns: one curve
