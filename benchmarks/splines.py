@@ -262,15 +262,16 @@ def bench_batch(batch: int, n: int):
     # and the one vmap in float32, JAX's default dtype (SciPy computes in float64)
     variants["vmap_float32"] = variants["vmap"]
     fns = {"scipy": lambda: scipy_loop(times, keys)}
+    programs = {}  # each variant's compiled program
     for name, fn in variants.items():
         fit = jax.jit(fn, compiler_options=qs.compiler_options())
         dtype = jnp.float32 if name.endswith("float32") else tj.dtype
         tn, kn = tj.astype(dtype), kj.astype(dtype)
         t0 = time.perf_counter()
-        compiled = fit.lower(tn, kn).compile()
+        programs[name] = fit.lower(tn, kn).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t0
         fns[name] = functools.partial(
-            lambda c, t, k: jax.block_until_ready(c(t, k)), compiled, tn, kn
+            lambda c, t, k: jax.block_until_ready(c(t, k)), programs[name], tn, kn
         )
     # one eager vmap, whose fits quatjax runs in parts on one thread per core (CPU)
     eager = jax.vmap(lambda t, k: one((t, k)))
@@ -280,12 +281,12 @@ def bench_batch(batch: int, n: int):
     fns["eager"] = lambda: jax.block_until_ready(eager(tj, kj))
     out.update(batch_rounds(fns, BATCH_ROUNDS))
     # the same on uniformly random rotations (large steps), in rounds of their own: the
-    # one jitted vmap and the eager call against SciPy's loop on those keys
+    # one jitted vmap (the walks' program: the same shapes) and the eager call against
+    # SciPy's loop on those keys
     rt, rk = random_batch_data(batch, n)
     rtj, rkj = jnp.asarray(rt), jnp.asarray(rk)
-    jitted = jax.jit(variants["vmap"], compiler_options=qs.compiler_options())
-    compiled = jitted.lower(rtj, rkj).compile()
-    jax.block_until_ready(eager(rtj, rkj))  # its first call
+    compiled = programs["vmap"]
+    jax.block_until_ready(eager(rtj, rkj))  # its first call on these values
     large = {
         "scipy": lambda: scipy_loop(rt, rk),
         "vmap": lambda: jax.block_until_ready(compiled(rtj, rkj)),
