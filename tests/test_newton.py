@@ -20,7 +20,13 @@ import quatjax as qj
 from quatjax import splines as qs
 from quatjax._jacobians import coefficient_table, coefficients
 from quatjax.splines import _minimal as m
-from quatjax.splines._banded import CondensedFactors, block_factor, block_solve, block_thomas
+from quatjax.splines._banded import (
+    CondensedFactors,
+    _schur_inverse,
+    block_factor,
+    block_solve,
+    block_thomas,
+)
 from quatjax.splines._classic import _key_tangents
 from quatjax.splines._newton import (
     _relaxed,
@@ -234,6 +240,24 @@ def test_block_thomas_equals_the_dense_solve(b):
     rhs = rng.normal(size=(n, b))
     got = block_thomas(*(jnp.asarray(m) for m in blocks), jnp.asarray(rhs))
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_schur_inverse_is_the_inverse(dtype):
+    """The condensed sweep's 6 x 6 pivots are inverted by their 3 x 3 blocks
+    (`_banded._schur_inverse`): a batch of positive definite pivots and of symmetric
+    indefinite ones (whose leading block is not singular), as LAPACK inverts them."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(2, 5, 6, 6))
+    spd = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(6)
+    indefinite = a + np.swapaxes(a, -1, -2)
+    for mats in (spd, indefinite):
+        got = np.asarray(_schur_inverse(jnp.asarray(mats, dtype)))
+        assert got.dtype == dtype and got.shape == mats.shape
+        want = np.linalg.inv(mats)
+        cond = np.linalg.cond(mats).max()
+        atol = 50 * np.finfo(dtype).eps * cond * np.abs(want).max()
+        np.testing.assert_allclose(got, want, rtol=0, atol=atol)
 
 
 def test_block_tridiagonal_transpose_is_the_dense_transpose():

@@ -38,19 +38,56 @@ def _probe_blocks(mv, n: int, b: int, dtype):
     return swap(diag), lower, upper
 
 
-def _inverse(m: Array) -> Array:
-    """`m^-1` of one `(b, b)` pivot: by the adjugate for `b = 3`, else LAPACK's `inv`.
+def _adjugate_inverse(m: Array) -> Array:
+    """`m^-1` of `(..., 3, 3)` by the adjugate: with rows `m_0, m_1, m_2`, the columns
+    `m_1 x m_2`, `m_2 x m_0`, `m_0 x m_1` over `det = m_0 . (m_1 x m_2)`."""
+    rows = [m[..., 0, :], m[..., 1, :], m[..., 2, :]]
+    cols = [jnp.cross(rows[1], rows[2]), jnp.cross(rows[2], rows[0]), jnp.cross(rows[0], rows[1])]
+    det = jnp.sum(rows[0] * cols[0], axis=-1)
+    return jnp.stack(cols, axis=-1) / det[..., None, None]
 
-    With rows `m_0, m_1, m_2`, the inverse has the columns `m_1 x m_2`, `m_2 x m_0`,
-    `m_0 x m_1` over `det = m_0 . (m_1 x m_2)`: a few fused products where the
-    LAPACK call is a factorisation and four triangular solves (the 3 x 3 warm start
-    of the spline fit, `_minimal._warm_start`: ~20 -> 8-13 ms at 10^4 keys). No
-    pivoting: meant for the well-conditioned pivots of diagonally dominant systems.
+
+def _schur_inverse(m: Array) -> Array:
+    """`m^-1` of `(..., 6, 6)` by its 3 x 3 blocks: with `m = [[A, B], [C, D]]` and the
+    Schur complement `S = D - C A^-1 B`,
+
+        m^-1 = [[A^-1 + A^-1 B S^-1 C A^-1, -A^-1 B S^-1], [-S^-1 C A^-1, S^-1]],
+
+    `A^-1` and `S^-1` by the adjugate (`_adjugate_inverse`): a few fused products where
+    LAPACK's `inv` is a factorisation and two triangular solves, each with transposes of
+    the layout per matrix of a vmapped batch. For the pivots of `_condensed_factor`'s
+    reduced sweep (the spline fit's, whose `A` is the angular velocities' block of a
+    pivot of the reduced Hessian). No pivoting: where the pivot is positive definite, so
+    are `A` and `S`; elsewhere a poor step is the solver's to reject.
+
+    Measured against LAPACK's pivoted `inv` there (whole fits, alternating runs in one
+    process, medians of 7): 10^4 keys at 60 degrees 0.92x the time, 1000 keys at 150
+    degrees 0.93x, the vmapped 1000 x 20 batch of 60-degree walks 0.94x and of random
+    rotations 0.92x. Over the solver's regimes (`BlockNewton.reuse`; two draws of the
+    uneven and hard sets): the 12 walks the same 123 steps, the 30 uneven walks 665 and
+    747 against 665 and 733 (all converged, J within 5e-13), the 32 hard sets 3062 and
+    2481 against 3019 and 2430, 2 and 0 out of steps against 1 and 0 (they are chaotic
+    in the rounding: 4-5 of each draw end at other stationary points in either).
     """
-    if m.shape[-1] != 3:
-        return jnp.linalg.inv(m)
-    cols = [jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])]
-    return jnp.stack(cols, axis=-1) / jnp.dot(m[0], cols[0])
+    a, b, c, d = m[..., :3, :3], m[..., :3, 3:], m[..., 3:, :3], m[..., 3:, 3:]
+    a_inv = _adjugate_inverse(a)
+    a_inv_b, c_a_inv = a_inv @ b, c @ a_inv
+    s_inv = _adjugate_inverse(d - c @ a_inv_b)
+    upper = -a_inv_b @ s_inv
+    top = jnp.concatenate([a_inv - upper @ c_a_inv, upper], axis=-1)
+    return jnp.concatenate([top, jnp.concatenate([-s_inv @ c_a_inv, s_inv], axis=-1)], axis=-2)
+
+
+def _inverse(m: Array) -> Array:
+    """`m^-1` of one `(b, b)` pivot: by the adjugate for `b = 3` (`_adjugate_inverse`), a
+    few fused products where the LAPACK call is a factorisation and two triangular solves
+    (the 3 x 3 warm start of the spline fit, `_minimal._warm_start`: ~20 -> 8-13 ms at
+    10^4 keys); else LAPACK's pivoted `inv`. No pivoting for `b = 3`: meant for the
+    well-conditioned pivots of diagonally dominant systems.
+    """
+    if m.shape[-1] == 3:
+        return _adjugate_inverse(m)
+    return jnp.linalg.inv(m)
 
 
 class ThomasFactors(NamedTuple):
@@ -94,10 +131,15 @@ def block_factor(
 
     if local:
         return _condensed_factor(diag, lower, upper, local)
+    return _thomas_factor(diag, lower, upper, _inverse)
+
+
+def _thomas_factor(diag: Array, lower: Array, upper: Array, inverse) -> ThomasFactors:
+    """`block_factor` without condensation, the pivots inverted by `inverse`."""
 
     def forward(c_prev, blocks):
         dj, lj, uj = blocks
-        m_inv = _inverse(dj - lj @ c_prev)
+        m_inv = inverse(dj - lj @ c_prev)
         c = m_inv @ uj
         return c, (c, m_inv)
 
@@ -151,7 +193,9 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> Co
         U'_j = U_nn - D_nb Q_j,                r'_j = r_n - D_nb E_j r_b_j - L_nb E_j-1 r_b_j-1,
 
     and then `b_j = E_j r_b_j - P_j n_j - Q_j n_j+1`. The `B_j` are inverted all at
-    once, outside the sweep, and the sweep runs on the smaller blocks of `n`.
+    once, outside the sweep, and the sweep runs on the smaller blocks of `n`, whose
+    pivots are inverted without pivoting where they are 6 x 6 (`_schur_inverse`: the
+    structure promised is the spline fit's, positive definite near its optimum).
     Returns the reduced system's factors and `L'`, and `E`, `P`, `Q` and `D_nb`.
     """
     p = diag.shape[-1] - local
@@ -161,7 +205,8 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> Co
     d_red = diag[:, :p, :p] - d_nb @ pm - l_nb @ _previous(qm)
     l_red = lower[:, :p, :p] - l_nb @ _previous(pm)
     u_red = upper[:, :p, :p] - d_nb @ qm
-    return CondensedFactors(block_factor(d_red, l_red, u_red), l_red, e, pm, qm, d_nb)
+    inverse = _schur_inverse if p == 6 else _inverse  # (the spline fit's p = 6)
+    return CondensedFactors(_thomas_factor(d_red, l_red, u_red, inverse), l_red, e, pm, qm, d_nb)
 
 
 def block_solve(factors: ThomasFactors | CondensedFactors, lower: Array, rhs: Array) -> Array:
