@@ -178,18 +178,32 @@ def test_compiler_options_serve_eager_and_jitted_fits(monkeypatch):
     from quatjax.splines import _compile, _minimal
 
     shipped = _compile._COMPILER_OPTIONS["cpu"]  # the suite runs on CPU
-    assert set(shipped) == {"xla_cpu_use_fusion_emitters", "xla_backend_optimization_level"}
+    assert set(shipped) == {
+        "xla_cpu_use_fusion_emitters",
+        "xla_backend_optimization_level",
+        "xla_cpu_multi_thread_eigen",
+        "xla_cpu_experimental_ynn_fusion_type",
+    }
+    threads = {"xla_cpu_multi_thread_eigen": False, "xla_cpu_experimental_ynn_fusion_type": ""}
     # what `XLA_FLAGS` sets is the user's (here the test run's flags: `conftest.py`)
     for flags, left in [
         ("", shipped),
-        ("--xla_backend_optimization_level=3", {"xla_cpu_use_fusion_emitters": False}),
-        ("--xla_dump_to=x --xla_cpu_use_fusion_emitters", {"xla_backend_optimization_level": 1}),
-        ("--xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=0", {}),
+        ("--xla_backend_optimization_level=3", {"xla_cpu_use_fusion_emitters": False, **threads}),
+        (
+            "--xla_dump_to=x --xla_cpu_use_fusion_emitters",
+            {"xla_backend_optimization_level": 1, **threads},
+        ),
+        ("--xla_cpu_use_fusion_emitters=true --xla_backend_optimization_level=0", threads),
         ("--xla_backend_optimization_level_x=0", shipped),  # another option's name
     ]:
         monkeypatch.setenv("XLA_FLAGS", flags)
         _compile._accepted_options.cache_clear()
         assert qs.compiler_options() == left, flags
+    # an option this XLA does not take is left out, and the others kept
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setitem(_compile._COMPILER_OPTIONS, "cpu", {**shipped, "xla_no_such_option": 1})
+    _compile._accepted_options.cache_clear()
+    assert qs.compiler_options() == shipped
     monkeypatch.undo()
     _compile._accepted_options.cache_clear()
     options = qs.compiler_options()

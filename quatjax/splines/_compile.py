@@ -50,8 +50,24 @@ def _compiled_on_its_own() -> bool:
 # compiled in 2.2 s but ran 1.8x slower. A first eager call on 10 keys (trace,
 # compile, solve) took 9.0-9.7 s before, 5.0-5.4 s after; an eager vmap over 6 of
 # them 16.4 s before, 10.3 s after.
+#
+# And the fit's small products and reductions on the calling thread: Eigen's threaded
+# matrix products and XLA's YNNPACK fusions (of dots and reductions) pay more for
+# handing work to other threads than the work costs. A scan of 1000 products of batches
+# of 100 6 x 6 matrices took ~50 us a step, 7 us with Eigen on one thread; their sums of
+# products ~80 us, 6 us without the YNNPACK fusions. Whole fits (medians of 7-11
+# alternating runs in one process, three sets, against the two options above alone):
+# the vmapped 1000 x 20 batch of 60-degree walks 0.87-0.89x the time, of random
+# rotations 0.81-0.89x, 100, 1000 and 10^4 keys 0.82-1.01x, 0.83-1.01x and 0.84-1.01x;
+# Eigen on one thread alone gave 0.92-0.97x on the batch; compile times within their
+# noise (10 keys 6.1-7.2 s, the batch 8.6-11.1 s, either way, fresh processes).
 _COMPILER_OPTIONS = {
-    "cpu": {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
+    "cpu": {
+        "xla_cpu_use_fusion_emitters": False,
+        "xla_backend_optimization_level": 1,
+        "xla_cpu_multi_thread_eigen": False,
+        "xla_cpu_experimental_ynn_fusion_type": "",
+    },
 }
 
 
@@ -72,13 +88,18 @@ def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
         for name, value in _COMPILER_OPTIONS.get(backend, {}).items()
         if not _set_in_xla_flags(name)
     }
-    if options:
-        try:  # probed once on a trivial program, on that backend
-            x = jax.device_put(np.float32(0), jax.devices(backend)[0])
-            jax.jit(lambda x: x + 1, compiler_options=options).lower(x).compile()
+    try:
+        x = jax.device_put(np.float32(0), jax.devices(backend)[0])
+    except Exception:  # no such backend
+        return ()
+    accepted = []
+    for name, value in options.items():
+        try:  # each probed once on a trivial program, on that backend
+            jax.jit(lambda x: x + 1, compiler_options={name: value}).lower(x).compile()
         except Exception:  # an older jax (no `compiler_options`) or XLA (no such option)
-            return ()
-    return tuple(options.items())
+            continue
+        accepted.append((name, value))
+    return tuple(accepted)
 
 
 def compiler_options(backend: str | None = None) -> dict[str, Any]:
@@ -87,10 +108,12 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
     An eager `fit_minimal_acceleration` call uses them; inside your own `jax.jit`
     the fit is part of your program, compiled with your options, so pass these:
     `jax.jit(f, compiler_options=quatjax.splines.compiler_options())`. On CPU they
-    turn off XLA's fusion emitters and compile at LLVM -O1: the fit compiles in
-    ~40% less time and runs as fast. Options that `XLA_FLAGS` sets (read at the
-    first call) are left to it. Empty where no option is known to help, or where
-    this JAX or XLA does not take them.
+    turn off XLA's fusion emitters and compile at LLVM -O1 (the fit compiles in
+    ~40% less time and runs as fast), and run Eigen's matrix products on one thread
+    and XLA's reductions without YNNPACK (the fit's are small: 0.8-0.9x the time of a
+    vmapped batch). Options that `XLA_FLAGS` sets (read at the first call) are left
+    to it. Empty where no option is known to help; an option this JAX or XLA does not
+    take is left out.
     """
     return dict(_accepted_options(backend or jax.default_backend()))
 
