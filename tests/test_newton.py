@@ -19,13 +19,9 @@ from scipy.spatial.transform import Rotation
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax._jacobians import coefficient_table, coefficients
-from quatjax.splines import _banded
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import (
-    PARTITION_FROM,
     CondensedFactors,
-    PartitionedFactors,
-    _partitioned_factor,
     _schur_inverse,
     block_factor,
     block_solve,
@@ -246,16 +242,14 @@ def test_block_thomas_equals_the_dense_solve(b):
     np.testing.assert_allclose(got.reshape(-1), np.linalg.solve(dense, rhs.reshape(-1)), rtol=1e-12)
 
 
-@pytest.mark.parametrize("size", [6, 12])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_schur_inverse_is_the_inverse(dtype, size):
+def test_schur_inverse_is_the_inverse(dtype):
     """The condensed sweep's 6 x 6 pivots are inverted by their 3 x 3 blocks
-    (`_banded._schur_inverse`), the partitioned sweep's reduced 12 x 12 ones by 6 x 6
-    blocks in turn: a batch of positive definite pivots and of symmetric indefinite ones
-    (whose leading blocks are not singular), as LAPACK inverts them."""
+    (`_banded._schur_inverse`): a batch of positive definite pivots and of symmetric
+    indefinite ones (whose leading block is not singular), as LAPACK inverts them."""
     rng = np.random.default_rng(4)
-    a = rng.normal(size=(2, 5, size, size))
-    spd = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(size)
+    a = rng.normal(size=(2, 5, 6, 6))
+    spd = a @ np.swapaxes(a, -1, -2) + 0.5 * np.eye(6)
     indefinite = a + np.swapaxes(a, -1, -2)
     for mats in (spd, indefinite):
         got = np.asarray(_schur_inverse(jnp.asarray(mats, dtype)))
@@ -264,54 +258,6 @@ def test_schur_inverse_is_the_inverse(dtype, size):
         cond = np.linalg.cond(mats).max()
         atol = 50 * np.finfo(dtype).eps * cond * np.abs(want).max()
         np.testing.assert_allclose(got, want, rtol=0, atol=atol)
-
-
-def _random_blocks(rng, n, b, local=0):
-    blocks = [rng.normal(size=(n, b, b)) for _ in range(3)]
-    blocks[0] += 4.0 * b * np.eye(b)
-    blocks[1][0], blocks[2][-1] = 0.0, 0.0
-    if local:
-        blocks[2][:, :, b - local :] = 0.0
-        blocks[1][:, b - local :, :] = 0.0
-    return blocks
-
-
-@pytest.mark.parametrize("m", [2, 7, 10])
-def test_partitioned_factor_solves_as_the_dense_solve(m):
-    """A long system factored in parts of `m` blocks (`_partitioned_factor`, SPIKE): 50
-    blocks in parts of 2 (no filling), 7 (the last part filled out) and 10, as the dense
-    solve."""
-    rng = np.random.default_rng(m)
-    blocks = _random_blocks(rng, 50, 3)
-    dense = _dense_blocks(blocks)
-    jblocks = [jnp.asarray(x) for x in blocks]
-    factors = _partitioned_factor(*jblocks, _banded._inverse, m)
-    assert factors.v.shape == (m, -(-50 // m), 3, 3)
-    for seed in (0, 1):  # several right-hand sides of one factorisation
-        rhs = np.random.default_rng(seed).normal(size=(50, 3))
-        want = np.linalg.solve(dense, rhs.reshape(-1)).reshape(50, 3)
-        got = block_solve(factors, jblocks[1], jnp.asarray(rhs))
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
-
-
-@pytest.mark.parametrize("b, local", [(3, 0), (m.BLOCK, m.BUBBLES)])
-def test_long_systems_are_factored_in_parts(b, local):
-    """From `PARTITION_FROM` blocks a sweep whose pivots are inverted by fused products
-    (3 x 3 by the adjugate, the condensed 6 x 6 by `_schur_inverse`) runs in parts: the
-    warm start's and the fit's systems, as the dense solve."""
-    n = PARTITION_FROM + 5
-    blocks = _random_blocks(np.random.default_rng(b), n, b, local)
-    jblocks = [jnp.asarray(x) for x in blocks]
-    factors = block_factor(*jblocks, local=local)
-    inner = factors.reduced if local else factors
-    assert isinstance(inner, PartitionedFactors)
-    rhs = np.random.default_rng(1).normal(size=(n, b))
-    want = np.linalg.solve(_dense_blocks(blocks), rhs.reshape(-1)).reshape(n, b)
-    got = block_solve(factors, jblocks[1], jnp.asarray(rhs))
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
-    # and below it, in one sweep
-    short = block_factor(*(x[:50] for x in jblocks), local=local)
-    assert not isinstance(short.reduced if local else short, PartitionedFactors)
 
 
 def test_block_tridiagonal_transpose_is_the_dense_transpose():

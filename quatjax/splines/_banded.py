@@ -69,12 +69,10 @@ def _schur_inverse(m: Array) -> Array:
     2481 against 3019 and 2430, 2 and 0 out of steps against 1 and 0 (they are chaotic
     in the rounding: 4-5 of each draw end at other stationary points in either).
     """
-    h = m.shape[-1] // 2
-    a, b, c, d = m[..., :h, :h], m[..., :h, h:], m[..., h:, :h], m[..., h:, h:]
-    a_inv = _schur_inverse(a) if h > 3 else _adjugate_inverse(a)
+    a, b, c, d = m[..., :3, :3], m[..., :3, 3:], m[..., 3:, :3], m[..., 3:, 3:]
+    a_inv = _adjugate_inverse(a)
     a_inv_b, c_a_inv = a_inv @ b, c @ a_inv
-    sc = d - c @ a_inv_b
-    s_inv = _schur_inverse(sc) if h > 3 else _adjugate_inverse(sc)
+    s_inv = _adjugate_inverse(d - c @ a_inv_b)
     upper = -a_inv_b @ s_inv
     top = jnp.concatenate([a_inv - upper @ c_a_inv, upper], axis=-1)
     return jnp.concatenate([top, jnp.concatenate([-s_inv @ c_a_inv, s_inv], axis=-1)], axis=-2)
@@ -100,24 +98,12 @@ class ThomasFactors(NamedTuple):
     m_inv: Array
 
 
-class PartitionedFactors(NamedTuple):
-    """`block_factor` of a long system in `P` parts of `m` blocks (`_partitioned_factor`):
-    the parts' own factors `(P, m, b, b)`, the spikes `v` and `w` `(P, m, b, b)` and the
-    reduced system's factors `(P, 2b, 2b)` and lower blocks."""
-
-    parts: ThomasFactors
-    v: Array
-    w: Array
-    reduced: ThomasFactors
-    reduced_lower: Array
-
-
 class CondensedFactors(NamedTuple):
     """`block_factor` with the last `local` unknowns of each block condensed out
     (`_condensed_factor`): the reduced system's factors and lower blocks, and `E_j`,
     `P_j`, `Q_j` and `D_nb` of the condensation."""
 
-    reduced: ThomasFactors | PartitionedFactors
+    reduced: ThomasFactors
     l_red: Array
     e: Array
     pm: Array
@@ -145,24 +131,11 @@ def block_factor(
 
     if local:
         return _condensed_factor(diag, lower, upper, local)
-    return _sweep_factor(diag, lower, upper, _inverse, fused=diag.shape[-1] == 3)
-
-
-def _sweep_factor(
-    diag: Array, lower: Array, upper: Array, inverse, fused: bool
-) -> ThomasFactors | PartitionedFactors:
-    """`block_factor` without condensation, the pivots inverted by `inverse`: in parts
-    (`_partitioned_factor`) where the system is long and `inverse` is `fused` (a few
-    fused products, whose cost per pivot falls when they are batched; LAPACK's does
-    not), else in one sweep (`_thomas_factor`)."""
-    n = diag.shape[0]
-    if fused and n >= PARTITION_FROM:
-        return _partitioned_factor(diag, lower, upper, inverse, _part_length(n))
-    return _thomas_factor(diag, lower, upper, inverse)
+    return _thomas_factor(diag, lower, upper, _inverse)
 
 
 def _thomas_factor(diag: Array, lower: Array, upper: Array, inverse) -> ThomasFactors:
-    """`block_factor` in one sweep, the pivots inverted by `inverse`."""
+    """`block_factor` without condensation, the pivots inverted by `inverse`."""
 
     def forward(c_prev, blocks):
         dj, lj, uj = blocks
@@ -170,90 +143,9 @@ def _thomas_factor(diag: Array, lower: Array, upper: Array, inverse) -> ThomasFa
         c = m_inv @ uj
         return c, (c, m_inv)
 
-    # (blocks `(n, ..., b, b)`: the leading axis swept, the others batched)
-    _, factors = jax.lax.scan(forward, jnp.zeros(diag.shape[1:], diag.dtype), (diag, lower, upper))
+    b = diag.shape[-1]
+    _, factors = jax.lax.scan(forward, jnp.zeros((b, b), diag.dtype), (diag, lower, upper))
     return ThomasFactors(*factors)
-
-
-PARTITION_FROM = 256  # blocks from which a fused sweep runs in parts (`_partitioned_factor`)
-
-
-def _part_length(n: int) -> int:
-    """Blocks per part of `_partitioned_factor` for `n` blocks: about `sqrt(n)`, so that
-    the parts' sweeps (`m` steps) and the reduced system's (`n / m`) are about equal."""
-    return max(2, round(n**0.5))
-
-
-def _in_parts(a: Array, parts: int, m: int, fill: Array) -> Array:
-    """`a` `(n, ...)` as `(m, parts, ...)`: row `k m + i` at `[i, k]`, the rows after the
-    last filled with `fill`. Parts along the second axis, so that a sweep over the
-    first runs on all parts at once (each step's products batched over them)."""
-    pad = parts * m - a.shape[0]
-    if pad:
-        a = jnp.concatenate([a, jnp.broadcast_to(fill, (pad, *a.shape[1:])).astype(a.dtype)])
-    return jnp.swapaxes(a.reshape(parts, m, *a.shape[1:]), 0, 1)
-
-
-def _partitioned_factor(
-    diag: Array, lower: Array, upper: Array, inverse, m: int
-) -> PartitionedFactors:
-    """`block_factor` of `n` blocks in `P = ceil(n / m)` parts of `m` (the last filled out
-    with identity blocks), as the SPIKE algorithm splits a banded system (Polizzi &
-    Sameh 2006, "A parallel hybrid banded system solver: the SPIKE algorithm", Parallel
-    Computing 32).
-
-    With `A_k` part `k`'s own block-tridiagonal system, `L_k` the lower block of its first
-    row (coupling to part `k-1`'s last unknowns) and `U_k` the upper block of its last
-    row (to part `k+1`'s first), the solution is `x_k = g_k - V_k top_k+1 - W_k bot_k-1`,
-    with `A_k g_k = r_k` and the spikes `A_k V_k = [0; ...; U_k]`, `A_k W_k = [L_k; ...;
-    0]`. The first and last rows of that, `z_k = (top_k, bot_k)`, are a block-tridiagonal
-    system of `P` blocks of `2b`, with identity diagonal blocks. All parts are factored
-    and solved at once (each step's products batched over the parts), so a sweep takes
-    `m + P` sequential steps instead of `n`, and a step of a few small kernels costs
-    about as much on `P` blocks as on one. No pivoting between blocks, as in one sweep.
-
-    Measured against one sweep (the spline fit's condensed systems, pivots 6 x 6,
-    `_schur_inverse`; a factorisation and five solves, medians of 11 alternating runs):
-    64 and 128 blocks 1.30 against 1.14 ms and 1.92 against 1.73 (hence from
-    `PARTITION_FROM` = 256), 300 blocks 3.6 against 4.0 ms, 1000 12.6 against 14.4 ms,
-    10^4 145 against 179 ms (parts of `m` = `sqrt(n) / 2` or `2 sqrt(n)`: within 5%
-    of these); whole fits at 60 degrees, 300, 1000 and 10^4 keys, 0.85x, 0.87x and
-    0.97x the time, 10^4 keys at 150 degrees 0.93x, the coefficients equal to 1e-12 of
-    the largest.
-    """
-    n, b = diag.shape[0], diag.shape[-1]
-    parts = -(-n // m)
-    eye = jnp.eye(b, dtype=diag.dtype)
-    zero = jnp.zeros((b, b), diag.dtype)
-    d, lo, up = (_in_parts(x, parts, m, f) for x, f in ((diag, eye), (lower, zero), (upper, zero)))
-    couple_lower, couple_upper = lo[0], up[-1]  # (P, b, b)
-    lo, up = lo.at[0].set(0.0), up.at[-1].set(0.0)
-    own = _thomas_factor(d, lo, up, inverse)
-    rhs = jnp.zeros((m, parts, b, 2 * b), diag.dtype)
-    rhs = rhs.at[-1, :, :, :b].set(couple_upper).at[0, :, :, b:].set(couple_lower)
-    spikes = _thomas_solve(own, lo, rhs)
-    v, w = spikes[..., :b], spikes[..., b:]
-    r_lower = jnp.zeros((parts, 2 * b, 2 * b), diag.dtype)
-    r_lower = r_lower.at[:, :b, b:].set(w[0]).at[:, b:, b:].set(w[-1])
-    r_upper = jnp.zeros((parts, 2 * b, 2 * b), diag.dtype)
-    r_upper = r_upper.at[:, :b, :b].set(v[0]).at[:, b:, :b].set(v[-1])
-    r_diag = jnp.broadcast_to(jnp.eye(2 * b, dtype=diag.dtype), r_lower.shape)
-    # (the reduced pivots, `2b` = 6 or 12, by 3 x 3 blocks too)
-    reduced = _thomas_factor(r_diag, r_lower, r_upper, _schur_inverse)
-    return PartitionedFactors(own, v, w, reduced, r_lower)
-
-
-def _partitioned_solve(factors: PartitionedFactors, lower: Array, rhs: Array) -> Array:
-    """`block_solve` with the factors of `_partitioned_factor`, for `rhs` `(n, b)`."""
-    own, v, w, reduced, r_lower = factors
-    m, parts, b = v.shape[:3]
-    n = rhs.shape[0]
-    lo = _in_parts(lower, parts, m, jnp.zeros((b, b), lower.dtype)).at[0].set(0.0)
-    g = _thomas_solve(own, lo, _in_parts(rhs, parts, m, jnp.zeros((b,), rhs.dtype)))
-    z = _thomas_solve(reduced, r_lower, jnp.concatenate([g[0], g[-1]], axis=-1))
-    top_next, bot_prev = _next(z[:, :b]), _previous(z[:, b:])
-    x = g - jnp.einsum("mkij,kj->mki", v, top_next) - jnp.einsum("mkij,kj->mki", w, bot_prev)
-    return jnp.swapaxes(x, 0, 1).reshape(parts * m, b)[:n]
 
 
 def _previous(a: Array) -> Array:
@@ -314,8 +206,7 @@ def _condensed_factor(diag: Array, lower: Array, upper: Array, local: int) -> Co
     l_red = lower[:, :p, :p] - l_nb @ _previous(pm)
     u_red = upper[:, :p, :p] - d_nb @ qm
     inverse = _schur_inverse if p == 6 else _inverse  # (the spline fit's p = 6)
-    reduced = _sweep_factor(d_red, l_red, u_red, inverse, fused=p in (3, 6))
-    return CondensedFactors(reduced, l_red, e, pm, qm, d_nb)
+    return CondensedFactors(_thomas_factor(d_red, l_red, u_red, inverse), l_red, e, pm, qm, d_nb)
 
 
 def block_solve(factors: ThomasFactors | CondensedFactors, lower: Array, rhs: Array) -> Array:
@@ -335,35 +226,22 @@ def block_solve(factors: ThomasFactors | CondensedFactors, lower: Array, rhs: Ar
             eb - jnp.einsum("nij,nj->ni", pm, nodes) - jnp.einsum("nij,nj->ni", qm, _next(nodes))
         )
         return jnp.concatenate([nodes, local], axis=-1)
-    if isinstance(factors, PartitionedFactors):
-        return _partitioned_solve(factors, lower, rhs)
-    return _thomas_solve(factors, lower, rhs)
-
-
-def _thomas_solve(factors: ThomasFactors, lower: Array, rhs: Array) -> Array:
-    """`block_solve` with the factors of one sweep, for `rhs` `(n, ..., b)` or `(n, ..., b,
-    k)` (`lower` `(n, ..., b, b)`)."""
     cs, m_inv = factors
-    if rhs.ndim == lower.ndim:  # blocks of columns
-        apply = jnp.matmul
-    else:  # vectors, under blocks that may carry batch axes of their own
-
-        def apply(a, x):
-            return (a @ x[..., None])[..., 0]
 
     def forward(d_prev, blocks):
         mj, lj, rj = blocks
-        d = apply(mj, rj - apply(lj, d_prev))
+        d = mj @ (rj - lj @ d_prev)
         return d, d
 
-    _, ds = jax.lax.scan(forward, jnp.zeros(rhs.shape[1:], rhs.dtype), (m_inv, lower, rhs))
+    b = rhs.shape[-1]
+    _, ds = jax.lax.scan(forward, jnp.zeros((b,), rhs.dtype), (m_inv, lower, rhs))
 
     def backward(x_next, blocks):
         c, d = blocks
-        x = d - apply(c, x_next)
+        x = d - c @ x_next
         return x, x
 
-    _, xs = jax.lax.scan(backward, jnp.zeros(rhs.shape[1:], rhs.dtype), (cs, ds), reverse=True)
+    _, xs = jax.lax.scan(backward, jnp.zeros((b,), rhs.dtype), (cs, ds), reverse=True)
     return xs
 
 
