@@ -56,9 +56,10 @@ def _compiled_on_its_own() -> bool:
 # handing work to other threads than the work costs. A scan of 1000 products of batches
 # of 100 6 x 6 matrices took ~50 us a step, 7 us with Eigen on one thread; their sums of
 # products ~80 us, 6 us without the YNNPACK fusions. Whole fits (medians of 7-11
-# alternating runs in one process, three sets, against the two options above alone):
-# the vmapped 1000 x 20 batch of 60-degree walks 0.87-0.89x the time, of random
-# rotations 0.81-0.89x, 100, 1000 and 10^4 keys 0.82-1.01x, 0.83-1.01x and 0.84-1.01x;
+# alternating runs in one process, against the two options above alone): the vmapped
+# 1000 x 20 batch of 60-degree walks 0.87-0.95x the time (four sets), of random
+# rotations 0.81-0.89x (three), 100, 1000 and 10^4 keys 0.90x, 0.86x and 0.91x (and
+# 0.82-1.01x in three sets with the sweep in parts then tried: docs/performance.md);
 # Eigen on one thread alone gave 0.92-0.97x on the batch; compile times within their
 # noise (10 keys 6.1-7.2 s, the batch 8.6-11.1 s, either way, fresh processes).
 _COMPILER_OPTIONS = {
