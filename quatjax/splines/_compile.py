@@ -111,7 +111,7 @@ def compiler_options(backend: str | None = None) -> dict[str, Any]:
     `jax.jit(f, compiler_options=quatjax.splines.compiler_options())`. On CPU they
     turn off XLA's fusion emitters and compile at LLVM -O1 (the fit compiles in
     ~40% less time and runs as fast), and run Eigen's matrix products on one thread
-    and XLA's reductions without YNNPACK (the fit's are small: 0.8-0.9x the time of a
+    and XLA's reductions without YNNPACK (the fit's are small: 0.81-0.95x the time of a
     vmapped batch). Options that `XLA_FLAGS` sets (read at the first call) are left
     to it. Empty where no option is known to help; an option this JAX or XLA does not
     take is left out.
