@@ -29,10 +29,16 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # parallel code generation (`llvm::SplitModule`: 18% of the samples of compiling a
 # gradient through the fit) then costs more than it saves (the process time of
 # compiling one fit 8% less, of its gradient 6% less, in alternating compiles of the
-# same lowered programs in one process).
+# same lowered programs in one process). The fourth is XLA's CPU preset for fast
+# compiles: on top of the three, a fit in 4 pieces of 6 keys compiled in 11.1-13.1 s
+# against 18.8-19.8 s (its coefficients' sum the same to 16 digits), and the suite ran
+# in 696 s against 839 s wall (1340 against 1625 worker-seconds; test_pieces.py 178
+# against 338 s, test_newton.py 241 against 380 s), every test passing either way. (It
+# does not serve the shipped options: `quatjax.splines._compile`.)
 TEST_XLA_FLAGS = (
     "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
     " --xla_cpu_parallel_codegen_split_count=1"
+    " --xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE"
 )
 if os.environ.get("QUATJAX_TEST_XLA_DEFAULTS") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")

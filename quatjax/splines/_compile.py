@@ -62,6 +62,12 @@ def _compiled_on_its_own() -> bool:
 # 0.82-1.01x in three sets with the sweep in parts then tried: docs/performance.md);
 # Eigen on one thread alone gave 0.92-0.97x on the batch; compile times within their
 # noise (10 keys 6.1-7.2 s, the batch 8.6-11.1 s, either way, fresh processes).
+# Rejected: XLA's preset for fast compiles (`xla_cpu_opt_preset=
+# CPU_OPT_PRESET_FAST_COMPILE`) on top of these: compile times within their noise (10 /
+# 100 / 1000 / 10^4 keys 4.2 / 5.9 / 6.8 / 7.8 s against 4.5 / 5.2 / 6.3 / 8.0 s), the
+# fits 1.17-1.32x slower and the 1000 x 20 batches 1.05x (walks) and 1.17x (random
+# rotations), medians of 7 alternating runs in one process. (At the test run's -O0 it
+# cuts compile times by a third: `tests/conftest.py`.)
 _COMPILER_OPTIONS = {
     "cpu": {
         "xla_cpu_use_fusion_emitters": False,
@@ -89,6 +95,8 @@ def _accepted_options(backend: str) -> tuple[tuple[str, Any], ...]:
         for name, value in _COMPILER_OPTIONS.get(backend, {}).items()
         if not _set_in_xla_flags(name)
     }
+    if not options:  # nothing to probe (no device touched)
+        return ()
     try:
         x = jax.device_put(np.float32(0), jax.devices(backend)[0])
     except Exception:  # no such backend
