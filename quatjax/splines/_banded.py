@@ -126,7 +126,13 @@ def block_factor(
     of odd-even reduction before the sweep (batched inverses; 71-86 ms: LAPACK's
     inverse costs ~2.3 us per pivot batched or not), pivots inverted by unrolled
     Gauss-Jordan in the sweep (126-410 ms, a dozen kernels per step), and `unroll` of
-    the scan (65-114 ms). The sweep's two products alone take 24-33 ms.
+    the scan (65-114 ms). The sweep's two products alone take 24-33 ms. Rejected too:
+    the sweeps' products (here and in `block_solve`, and in `_schur_inverse`) written as
+    products and sums, which fuse with their neighbours: a solve of 10^4 blocks of 6 x
+    6 alone 1.40 against 2.64 ms, the condensed sweep 23 against 28 ms, but whole fits
+    only 0.92-1.00x the time (100, 1000 and 10^4 keys) and the vmapped 1000 x 20 batch
+    of walks 1.07x and 1.14x (random rotations 1.01x and 1.02x; medians of 9 and 11
+    alternating runs in one process).
     """
 
     if local:
