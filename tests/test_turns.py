@@ -6,9 +6,10 @@ gives `J` 183.99, the other way round (`turns = -1`) 72.19 and once around S^3 t
 other way (`turns = -2`) 109.91. The default takes the shorter step on every interval
 and finds the optimum of that winding; these tests check that a given winding is
 fitted as asked and to its own optimum, and that `search_turns` stops where no single
-interval's turn lowers `J`. (Gradients through turned fits: `test_minimal_solvers.py`;
-`pieces=4` started turned: `test_pieces.py`; turns in the eager fit's windows:
-`test_newton.py`.)
+interval's turn lowers `J` (at the least `J` of every winding, on a walk where the
+descent from the shorter way alone stops above it). (Gradients through turned fits:
+`test_minimal_solvers.py`; `pieces=4` started turned: `test_pieces.py`; turns in the
+eager fit's windows: `test_newton.py`.)
 """
 
 import equinox as eqx
@@ -173,6 +174,34 @@ def test_search_turns_finds_a_winding_no_single_turn_improves():
     np.testing.assert_array_equal(curve.keys, unflip(jnp.asarray(KEYS)))
 
 
+def test_search_turns_from_both_starts_reaches_the_least_j_of_every_winding():
+    """On the 150-degree walk of 6 keys (seed 0) the descent from the shorter way stops at
+    one interval turned (J 199.59, measured), where four intervals turned the other way
+    round together give the least J of all 3^5 windings (82.33); the descent from every
+    interval turned reaches it (`_turns` module docstring: 16 of 16 such walks)."""
+    times, keys = walk(6, 150, seed=0)
+    turns, curve = qs.search_turns(times, keys)
+    j = float(qs.energy(curve))
+    shorter, alone = qs.search_turns(times, keys, starts=("shorter",))
+    assert float(qs.energy(alone)) > 2.0 * j
+    np.testing.assert_array_equal(np.asarray(shorter) != 0, [False, True, False, False, False])
+    # every winding, fitted as the search's trials are (10 key sets, 32 steps: its program)
+    windings = np.array(np.meshgrid(*[[0.0, -1.0, -2.0]] * 5, indexing="ij")).reshape(5, -1).T
+    trial = eqx.filter_vmap(
+        lambda k: qs.fit_minimal_acceleration(times, keys, turns=k, throw=False, max_steps=32)
+    )
+    energies = []
+    for lo in range(0, len(windings), 10):
+        batch = windings[lo : lo + 10]
+        batch = np.concatenate([batch, np.repeat(batch[-1:], 10 - len(batch), axis=0)])
+        curves = trial(jnp.asarray(batch))
+        e = np.asarray(eqx.filter_vmap(qs.energy)(curves))
+        energies.append(np.where(curves.result == optx.RESULTS.successful, e, np.inf))
+    energies = np.concatenate(energies)[: len(windings)]
+    assert j <= energies.min() * (1 + 1e-12), (j, energies.min())
+    np.testing.assert_array_equal(turns, windings[np.argmin(energies)])
+
+
 def test_search_turns_keeps_the_shorter_way_where_it_is_least():
     """A walk on which no single interval turned lowers J (60 degrees, seed 1): the
     default fit, as with `max_rounds=0` anywhere."""
@@ -203,6 +232,9 @@ def test_bad_search():
             qs.search_turns(TIMES, KEYS, max_rounds=bad)
         with pytest.raises(ValueError, match="`trial_steps` must be"):
             qs.search_turns(TIMES, KEYS, trial_steps=bad if bad != 1.5 else 0)
+    for starts in ((), ("longer",), "shortest"):
+        with pytest.raises(ValueError, match="`starts` must be a non-empty subset"):
+            qs.search_turns(TIMES, KEYS, starts=starts)
     with pytest.raises(ValueError, match=r"`rtol` must be a number in \[0, 1\)"):
         qs.search_turns(TIMES, KEYS, rtol=1.0)
     with pytest.raises(ValueError, match="runs eagerly"):

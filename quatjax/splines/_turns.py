@@ -4,15 +4,32 @@
 `fit_minimal_acceleration` finds the optimum of the winding it starts from
 (`turns`). This module looks for a winding of lower `J`, one interval at a time:
 
-    repeat: fit every winding that differs from the current one on one interval
-            (all of them at once, one vmapped fit), and keep the least J,
-    until no such change lowers J.
+    from every interval the shorter way, and again from every interval the other way
+    round:
+        repeat: fit every winding that differs from the current one on one interval
+                (all of them at once, one vmapped fit), and keep the least J,
+        until no such change lowers J;
+    keep the least J of the two descents.
 
 A greedy descent over a discrete choice: its result is a winding that no single
 interval's turn improves, not the least `J` over all windings (turns that pay only
-together are missed). Each round is one vmapped fit of `(n - 1) len(ways)` key sets of
-`n` keys (the turns are data: one compiled program for every round), so a round costs
-`O(n^2)` segments: meant for tens to a few hundred keys.
+together can be missed). Each round is one vmapped fit of `(n - 1) len(ways)` key sets
+of `n` keys (the turns are data: one compiled program for every round), so a round
+costs `O(n^2)` segments: meant for tens to a few hundred keys.
+
+The second start. At large steps the other way round is about as long as the shorter
+one (`2 pi - |d|` against `|d|`) but spins the other way, so that which intervals to
+turn is much like choosing a sign per interval so that the rates vary least; from the
+shorter way, a descent stops where several intervals would pay only when turned
+together. Measured against every one of the `3^(n-1)` windings (one chart each, the
+fits converged in 64 steps), on random walks (`tests/test_splines.walk`, seeds 0-3) at
+90, 120, 150 and 175 degrees: of 6 keys, the descent from the shorter way alone reached
+the least `J` on 13 of the 16 (the others 1.25x, 1.28x and 2.42x of it), from both
+starts on all 16; of 8 keys, on 9 and 13 of 16 (the three left 1.11-1.13x of it). The
+second descent takes as long again or longer (it has more intervals to turn back):
+searches after the first (compiling) one took 0.2-1.2 s against 0.1-0.6 s on those 6
+and 8 keys, and 4.9 against 1.5 s on 20 keys at 90 degrees (seed 1), where it found a
+winding of ten turns and `J` 218.23 against three turns and 230.49.
 """
 
 from __future__ import annotations
@@ -35,6 +52,7 @@ def search_turns(
     keys: ArrayLike,
     *,
     ways: tuple[int, ...] = (-1, -2),
+    starts: tuple[str, ...] = ("shorter", "other"),
     max_rounds: int | None = None,
     rtol: float = 1e-6,
     trial_steps: int = 32,
@@ -42,14 +60,16 @@ def search_turns(
 ) -> tuple[Float[Array, " n-1"], MinimalAcceleration]:
     """Search the ways round (`fit_minimal_acceleration`'s `turns`) for lower `J`.
 
-    Greedy descent from every interval the shorter way (the default fit): each round
-    fits, in one vmapped call, every winding that differs from the current one on one
-    interval by one of `ways`, and keeps the one of least `J` (`energy` of the fit)
-    where it is lower by more than `rtol` relative; it stops when none is. Intervals
-    whose key step is below 0.1 rad stay the shorter way.
+    Greedy descents (module docstring), from every interval the shorter way (the
+    default fit) and from every interval turned the other way round (`turns = -1`): each
+    round fits, in one vmapped call, every winding that differs from the current one on
+    one interval (its other ways of the shorter one and `ways`), and keeps the one of
+    least `J` (`energy` of the fit) where it is lower by more than `rtol` relative; a
+    descent stops when none is, and the least `J` of the descents is returned.
+    Intervals whose key step is below 0.1 rad stay the shorter way.
 
-    The result no single interval's turn improves; it is not the least `J` over all
-    windings, which are `3^(n-1)`. A round fits `(n - 1) len(ways)` key sets of `n`
+    The result no single interval's turn improves; it is not always the least `J` over
+    all windings, which are `3^(n-1)`. A round fits `(n - 1) len(ways)` key sets of `n`
     keys: meant for tens to a few hundred keys. It runs eagerly (its rounds are a
     Python loop on the fits' energies).
 
@@ -57,8 +77,13 @@ def search_turns(
 
     - `times`, `keys`: as for `fit_minimal_acceleration`.
     - `ways`: the turns to try, a non-empty subset of `{-2, -1}` (`-1` the other way
-      round, `-2` once around S^3; `(-2,)` keeps the keys' signs).
-    - `max_rounds`: at most this many changes (`None`: until none lowers `J`).
+      round, `-2` once around S^3; `(-2,)` keeps the keys' signs, and so searches from
+      the shorter way alone).
+    - `starts`: the windings to descend from, a non-empty subset of `("shorter",
+      "other")` (every interval the shorter way, every interval turned the other way
+      round); `("shorter",)` takes a third to a half of the time.
+    - `max_rounds`: at most this many changes in each descent (`None`: until none lowers
+      `J`; `0`: the default fit).
     - `rtol`: the least relative decrease of `J` that a change must bring.
     - `trial_steps`: the solver's step limit in the trials (a vmapped fit runs as many
       steps as its slowest member; a trial that has not converged is not kept).
@@ -73,6 +98,11 @@ def search_turns(
     ways = tuple(ways)
     if not ways or any(w not in TURNS or w == 0 for w in ways) or len(set(ways)) != len(ways):
         raise ValueError(f"`ways` must be distinct turns from {{-2, -1}}, got {ways}.")
+    starts = tuple(starts) if isinstance(starts, (tuple, list)) else (starts,)
+    if not starts or any(x not in ("shorter", "other") for x in starts):
+        raise ValueError(
+            f'`starts` must be a non-empty subset of ("shorter", "other"), got {starts!r}.'
+        )
     if max_rounds is not None and (
         isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 0
     ):
@@ -93,33 +123,51 @@ def search_turns(
     curve = fit(None, throw=False)  # the shorter way: raises on bad input, as the fit does
     dtype = curve.keys.dtype
     n = np.shape(times)[0]
-    turns = np.zeros((n - 1,), dtype)
-    solved = bool(curve.result == optx.RESULTS.successful)
-    best = float(energy(curve)) if solved else np.inf
     # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
     turnable = np.asarray(_turns_valid(jnp.asarray(keys, dtype), jnp.full((n - 1,), -1, dtype)))
 
     def trial_fits(t):
         limit = {"max_steps": trial_steps}
-        return eqx.filter_vmap(lambda k: fit(k, throw=False, **limit))(t)
+        curves = eqx.filter_vmap(lambda k: fit(k, throw=False, **limit))(jnp.asarray(t))
+        j = np.asarray(eqx.filter_vmap(energy)(curves))
+        ok = np.asarray(curves.result == optx.RESULTS.successful) & np.isfinite(j)
+        return np.where(ok, j, np.inf)
 
-    rounds = 0
-    while max_rounds is None or rounds < max_rounds:
-        # every winding one interval away; an interval that cannot turn keeps its way
-        trials = np.repeat(turns[None], len(ways) * (n - 1), axis=0)
-        for j, w in enumerate(ways):
-            rows = np.arange(n - 1) + j * (n - 1)
-            trials[rows, np.arange(n - 1)] = np.where(turnable, w, turns)
-        curves = trial_fits(jnp.asarray(trials))
-        j_trials = np.asarray(eqx.filter_vmap(energy)(curves))
-        ok = np.asarray(curves.result == optx.RESULTS.successful) & np.isfinite(j_trials)
-        ok &= np.any(trials != turns[None], axis=1)
-        j_trials = np.where(ok, j_trials, np.inf)
-        pick = int(np.argmin(j_trials))
-        if not j_trials[pick] < best * (1.0 - rtol):
-            break
-        turns, best = trials[pick], float(j_trials[pick])
-        rounds += 1
-    if rounds:
+    def descend(turns, best):
+        rounds = 0
+        while max_rounds is None or rounds < max_rounds:
+            # every winding one interval away (each interval's other ways: of the shorter
+            # way and `ways`); an interval that cannot turn keeps its way
+            trials = np.repeat(turns[None], len(ways) * (n - 1), axis=0)
+            for i in range(n - 1):
+                others = [w for w in values if w != turns[i]][: len(ways)]
+                for j, w in enumerate(others):
+                    trials[i + j * (n - 1), i] = w if turnable[i] else turns[i]
+            j_trials = trial_fits(trials)
+            j_trials = np.where(np.any(trials != turns[None], axis=1), j_trials, np.inf)
+            pick = int(np.argmin(j_trials))
+            if not j_trials[pick] < best * (1.0 - rtol):
+                break
+            turns, best = trials[pick], float(j_trials[pick])
+            rounds += 1
+        return turns, best
+
+    values = (0, *ways)
+
+    def solved_energy(c):  # (an unsolved fit is no bound)
+        return float(energy(c)) if bool(c.result == optx.RESULTS.successful) else np.inf
+
+    zero = np.zeros((n - 1,), dtype)
+    found = []
+    if "shorter" in starts or max_rounds == 0:
+        found.append(descend(zero, solved_energy(curve)))
+    if "other" in starts and -1 in ways and max_rounds != 0 and np.any(turnable):
+        other = np.where(turnable, -1.0, 0.0).astype(dtype)
+        # (the default fit's program: the turns are data)
+        found.append(descend(other, solved_energy(fit(other, throw=False))))
+    if not found:  # ("other",) where no interval can turn: the shorter way
+        found.append((zero, np.inf))
+    turns, _ = min(found, key=lambda f: f[1])  # (a tie: the first, the shorter way's)
+    if np.any(turns != 0):
         curve = fit(turns, throw=False)
     return jnp.asarray(turns), curve
