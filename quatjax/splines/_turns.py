@@ -29,7 +29,10 @@ starts on all 16; of 8 keys, on 9 and 13 of 16 (the three left 1.11-1.13x of it)
 second descent takes as long again or longer (it has more intervals to turn back):
 searches after the first (compiling) one took 0.2-1.2 s against 0.1-0.6 s on those 6
 and 8 keys, and 4.9 against 1.5 s on 20 keys at 90 degrees (seed 1), where it found a
-winding of ten turns and `J` 218.23 against three turns and 230.49.
+winding of ten turns and `J` 218.23 against three turns and 230.49. Tried and not
+kept: moves that also toggle runs of two and three intervals between the shorter way
+and the other way round (~2x the trials a round): on the 8-key walks the least `J` on 14
+of the 16 against 13 (three more found, two lost on other descents).
 """
 
 from __future__ import annotations
