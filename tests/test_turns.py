@@ -185,6 +185,8 @@ def test_search_turns_from_both_starts_reaches_the_least_j_of_every_winding():
     shorter, alone = qs.search_turns(times, keys, starts=("shorter",))
     assert float(qs.energy(alone)) > 2.0 * j
     np.testing.assert_array_equal(np.asarray(shorter) != 0, [False, True, False, False, False])
+    other, _ = qs.search_turns(times, keys, starts=("other",))  # that descent is the one
+    np.testing.assert_array_equal(other, turns)
     # every winding, fitted as the search's trials are (10 key sets, 32 steps: its program)
     windings = np.array(np.meshgrid(*[[0.0, -1.0, -2.0]] * 5, indexing="ij")).reshape(5, -1).T
     trial = eqx.filter_vmap(
