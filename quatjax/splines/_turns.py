@@ -168,7 +168,7 @@ def search_turns(
         other = np.where(turnable, -1.0, 0.0).astype(dtype)
         # (the default fit's program: the turns are data)
         found.append(descend(other, solved_energy(fit(other, throw=False))))
-    if not found:  # ("other",) where no interval can turn: the shorter way
+    if not found:  # only ("other",), where it does not apply: the default fit
         found.append((zero, np.inf))
     turns, _ = min(found, key=lambda f: f[1])  # (a tie: the first, the shorter way's)
     if np.any(turns != 0):
