@@ -237,6 +237,8 @@ def test_bad_search():
     for starts in ((), ("longer",), "shortest"):
         with pytest.raises(ValueError, match="`starts` must be a non-empty subset"):
             qs.search_turns(TIMES, KEYS, starts=starts)
+    with pytest.raises(ValueError, match="`ways` needs -1"):
+        qs.search_turns(TIMES, KEYS, starts=("other",), ways=(-2,))
     with pytest.raises(ValueError, match=r"`rtol` must be a number in \[0, 1\)"):
         qs.search_turns(TIMES, KEYS, rtol=1.0)
     with pytest.raises(ValueError, match="runs eagerly"):

@@ -84,7 +84,7 @@ def search_turns(
       the shorter way alone).
     - `starts`: the windings to descend from, a non-empty subset of `("shorter",
       "other")` (every interval the shorter way, every interval turned the other way
-      round); `("shorter",)` takes a third to a half of the time.
+      round; with -1 in `ways` only); `("shorter",)` takes a third to a half of the time.
     - `max_rounds`: at most this many changes in each descent (`None`: until none lowers
       `J`; `0`: the default fit).
     - `rtol`: the least relative decrease of `J` that a change must bring.
@@ -106,6 +106,8 @@ def search_turns(
         raise ValueError(
             f'`starts` must be a non-empty subset of ("shorter", "other"), got {starts!r}.'
         )
+    if starts == ("other",) and -1 not in ways:
+        raise ValueError("`starts=('other',)` turns every interval the other way: `ways` needs -1.")
     if max_rounds is not None and (
         isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 0
     ):
@@ -168,7 +170,7 @@ def search_turns(
         other = np.where(turnable, -1.0, 0.0).astype(dtype)
         # (the default fit's program: the turns are data)
         found.append(descend(other, solved_energy(fit(other, throw=False))))
-    if not found:  # only ("other",), where it does not apply: the default fit
+    if not found:  # only ("other",), where no interval can turn: the default fit
         found.append((zero, np.inf))
     turns, _ = min(found, key=lambda f: f[1])  # (a tie: the first, the shorter way's)
     if np.any(turns != 0):
