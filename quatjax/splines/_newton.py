@@ -282,7 +282,18 @@ class BlockNewton(optx.AbstractMinimiser):
       apart; the 27 that converged in both and there, within 2.4e-12). Per step it
       costs 3-5% at 10-100 keys (a 10-key fit 1.39 against 1.35 ms in the same 5
       steps, alternating runs). Depths 2 and 3 gained nothing more at 60 degrees in a
-      scratch test. Off by default here, where the step counts quoted are without it.
+      scratch test. At large steps deeper histories (Anderson type II, least squares on
+      the last `m` chord-step differences, reset with each factorisation) were measured
+      and not kept: 8 fits of 20 uniformly random rotations (the benchmarks'
+      `random_batch_data`, members 0-7) took 79 steps in all at depth 1, 71 at 2, 69 at
+      3 and 68 at 5, one Hessian each, the gradient still contracting only ~10x a
+      step at depth 5; in the vmapped 1000 x 20 batch, depth 3 took 197 chunk steps with
+      29 chunk Hessians against 187 with 37 (members decide Hessians together), and
+      ran in 0.93x the time (median of 11 alternating rounds' ratios, jitted, whichever
+      ran second in a round the slower by ~5%), the 60-degree walks' batch the same 95
+      chunk steps and 19 Hessians. Not adopted: a gain near this machine's noise, for
+      three more history arrays per member, and the harder regimes above not re-measured.
+      Off by default here, where the step counts quoted are without it.
     - `local`: the number of trailing unknowns of each block that are coupled only to
       their own block and to the next block's leading unknowns (the bubbles of the
       minimal-acceleration fit, which `fit_minimal_acceleration` sets); they are then
