@@ -293,7 +293,7 @@ class BlockNewton(optx.AbstractMinimiser):
       ran second in a round the slower by ~5%), the 60-degree walks' batch the same 95
       chunk steps and 19 Hessians. Not adopted: a gain near this machine's noise, for
       three more history arrays per member, and the harder regimes above not re-measured.
-      Off by default here, where the step counts quoted are without it.
+      `relax` is off by default here, where the step counts quoted are without it.
     - `local`: the number of trailing unknowns of each block that are coupled only to
       their own block and to the next block's leading unknowns (the bubbles of the
       minimal-acceleration fit, which `fit_minimal_acceleration` sets); they are then
