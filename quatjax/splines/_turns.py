@@ -138,6 +138,8 @@ def search_turns(
         ok = np.asarray(curves.result == optx.RESULTS.successful) & np.isfinite(j)
         return np.where(ok, j, np.inf)
 
+    values = (0, *ways)  # an interval's ways: the shorter one and `ways`
+
     def descend(turns, best):
         rounds = 0
         while max_rounds is None or rounds < max_rounds:
@@ -156,8 +158,6 @@ def search_turns(
             turns, best = trials[pick], float(j_trials[pick])
             rounds += 1
         return turns, best
-
-    values = (0, *ways)
 
     def solved_energy(c):  # (an unsolved fit is no bound)
         return float(energy(c)) if bool(c.result == optx.RESULTS.successful) else np.inf
