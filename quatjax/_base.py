@@ -34,7 +34,9 @@ _ARRAY_LIKE = (jax.Array, np.ndarray, np.generic, bool, int, float, complex)
 _STATIC = (str, bool, int, np.bool_, np.integer)
 
 
-def compiled(*static: str, checks: bool = False) -> Callable[[_F], _F]:
+def compiled(
+    *static: str, checks: bool = False, before: Callable | None = None
+) -> Callable[[_F], _F]:
     """Run a public op or curve constructor as one compiled program when it is called
     eagerly (`jax.jit`; `equinox.filter_jit` with `checks=True`).
 
@@ -59,6 +61,10 @@ def compiled(*static: str, checks: bool = False) -> Callable[[_F], _F]:
     check as `equinox.EquinoxRuntimeError` with its message, where under `jax.jit` it
     surfaces as an XLA callback error. (`filter_jit` takes every non-array argument as
     static, and costs more per call: fine for constructors, not for the ops.)
+
+    `before`, called with the call's arguments ahead of the program, checks values that
+    it can read where they are not traced (the non-negative weights of `mean` and
+    `align_vectors`): inside the program they are always traced.
     """
 
     def decorate(fn: _F) -> _F:
@@ -88,6 +94,8 @@ def compiled(*static: str, checks: bool = False) -> Callable[[_F], _F]:
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
+            if before is not None:
+                before(*args, **kwargs)
             if takes_all(args, kwargs):
                 return jitted(*args, **kwargs)
             if len(args) <= len(names):  # else the function's own TypeError

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _norm2
@@ -121,7 +122,30 @@ def _top_eigvec_jvp(primals, tangents):
     return v, eigvec_tangent(k, v, dk)
 
 
-@compiled("axis")
+def _non_negative(weights, name: str = "weights") -> None:
+    """Raise `ValueError` where concrete `weights` have a negative entry (as SciPy does);
+    traced ones (inside a `jit`, `vmap` or `grad`) cannot be read, and the functions
+    that take them return NaN there instead (`_weighted_top_eigvec`)."""
+    if weights is None:
+        return
+    try:
+        w = np.asarray(weights)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return
+    if w.dtype.kind in "biuf" and np.any(w < 0):
+        raise ValueError(f"`{name}` must be non-negative, got a smallest entry of {w.min()}.")
+
+
+def _weighted_top_eigvec(k: Array, bad: Array) -> Array:
+    """`_top_eigvec(k)`, NaN where `bad` (weights negative, or all zero: no rotation is
+    determined). There the eigenvector is taken of a matrix with a simple top eigenvalue
+    instead, so that no NaN reaches the derivatives of the others."""
+    safe = jnp.zeros(k.shape[-2:], k.dtype).at[0, 0].set(1.0)
+    v = _top_eigvec(jnp.where(bad[..., None, None], safe, k))
+    return jnp.where(bad[..., None], jnp.nan, v)
+
+
+@compiled("axis", before=lambda q, weights=None, axis=0: _non_negative(weights))
 def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quaternion:
     """Chordal L2 mean along `axis`, as SciPy's `Rotation.mean`.
 
@@ -132,6 +156,10 @@ def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quate
 
     **Arguments:** `q` `(..., 4)`; `weights` broadcastable to `q.shape[:-1]`,
     non-negative; `axis`: the batch axis to reduce (an int or a tuple).
+
+    An empty set (length 0 along `axis`) and, where they can be read (not traced),
+    negative `weights` raise `ValueError`, as in SciPy. Traced weights that are
+    negative, or all zero (where SciPy returns an arbitrary rotation), give NaN.
     """
     q = check_last(q, 4, "q")
     batch_nd = q.ndim - 1
@@ -142,6 +170,12 @@ def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quate
                 f"`axis` {a} is out of range for `q` of batch shape {tuple(q.shape[:-1])}."
             )
     axes = tuple(a % batch_nd for a in axes)
+    for a in axes:
+        if q.shape[a] == 0:
+            raise ValueError(
+                "The mean of an empty set of rotations is undefined: `q` of batch shape "
+                f"{tuple(q.shape[:-1])} has length 0 along axis {a}."
+            )
     if weights is None:
         w = jnp.ones(q.shape[:-1], dtype=q.dtype)
     else:
@@ -155,10 +189,11 @@ def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quate
                 f"shape {tuple(q.shape[:-1])} of `q`."
             ) from None
     m = jnp.sum((w[..., None, None] * q[..., :, None]) * q[..., None, :], axis=axes)
-    return _top_eigvec(m)
+    bad = jnp.any(w < 0, axis=axes) | ~(jnp.sum(w, axis=axes) > 0)
+    return _weighted_top_eigvec(m, bad)
 
 
-@compiled()
+@compiled(before=lambda a, b, weights=None: _non_negative(weights))
 def align_vectors(
     a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None
 ) -> tuple[Quaternion, Scalar]:
@@ -171,14 +206,19 @@ def align_vectors(
     vectors the problem is degenerate and the minimal rotation
     (`from_two_vectors(b, a)`) is returned, as SciPy does.
 
-    **Arguments:** `a`, `b`: `(..., N, 3)`; `weights`: `(..., N)` non-negative.
+    **Arguments:** `a`, `b`: `(..., N, 3)`, `N >= 1`; `weights`: `(..., N)`
+    non-negative.
+
+    Negative `weights` raise `ValueError` where they can be read (not traced), as in
+    SciPy. Traced weights that are negative, or all zero (where SciPy returns an
+    arbitrary rotation), give NaN.
     """
     a = check_last(a, 3, "a")
     b = check_last(b, 3, "b")
     same_dtype("a", a, "b", b)
-    if a.ndim < 2 or b.ndim < 2 or a.shape[-2] != b.shape[-2]:
+    if a.ndim < 2 or b.ndim < 2 or a.shape[-2] != b.shape[-2] or a.shape[-2] == 0:
         raise ValueError(
-            "`a` and `b` must have shape (..., N, 3) with the same N, got shapes "
+            "`a` and `b` must have shape (..., N, 3) with the same N >= 1, got shapes "
             f"{tuple(a.shape)} and {tuple(b.shape)}."
         )
     batch = broadcast_batch(a=a.shape[:-2], b=b.shape[:-2])
@@ -190,11 +230,13 @@ def align_vectors(
         same_dtype("a", a, "weights", w)
         if w.ndim == 0 or w.shape[-1] != n:
             raise ValueError(f"`weights` must have shape (..., {n}), got shape {tuple(w.shape)}.")
+    bad = jnp.any(w < 0, axis=-1) | ~(jnp.sum(w, axis=-1) > 0)
     if n == 1:
         q = from_two_vectors(b[..., 0, :], a[..., 0, :])
+        q = jnp.where(bad[..., None], jnp.nan, q)
     else:
         bmat = jnp.einsum("...n,...ni,...nj->...ij", w, a, b)
-        q = _top_eigvec(davenport(bmat))
+        q = _weighted_top_eigvec(davenport(bmat), jnp.broadcast_to(bad, bmat.shape[:-2]))
     rb = jnp.einsum("...ij,...nj->...ni", to_matrix(q), b)
     resid = jnp.sum(w * jnp.sum((a - rb) ** 2, axis=-1), axis=-1)
     zero = resid <= 0

@@ -50,7 +50,22 @@ import quatjax as qj
         ),
         (
             lambda: qj.align_vectors(np.ones((3, 3)), np.ones((2, 3))),
-            r"same N, got shapes \(3, 3\) and \(2, 3\)",
+            r"same N >= 1, got shapes \(3, 3\) and \(2, 3\)",
+        ),
+        # an empty set, and negative weights that can be read, as in SciPy
+        (lambda: qj.mean(np.ones((0, 4))), r"empty set of rotations is undefined"),
+        (lambda: qj.mean(np.ones((3, 0, 4)), axis=(0, 1)), r"length 0 along axis 1"),
+        (
+            lambda: qj.mean(np.ones((3, 4)), weights=[1.0, -2.0, 1.0]),
+            r"`weights` must be non-negative, got a smallest entry of -2.0",
+        ),
+        (
+            lambda: qj.align_vectors(np.ones((0, 3)), np.ones((0, 3))),
+            r"same N >= 1, got shapes \(0, 3\) and \(0, 3\)",
+        ),
+        (
+            lambda: qj.align_vectors(np.eye(3), np.eye(3), weights=jnp.array([1.0, -1.0, 0.0])),
+            r"`weights` must be non-negative",
         ),
         (
             lambda: qj.multiply(jnp.ones(4, jnp.float32), jnp.ones(4, jnp.float64)),
@@ -69,3 +84,26 @@ def test_errors_raise_at_trace_time_under_jit():
         jax.jit(qj.normalize)(jnp.ones((5, 3)))
     with pytest.raises(ValueError, match="`seq`"):
         jax.jit(lambda q: qj.to_euler(q, "abc"))(jnp.ones(4))
+
+
+def test_weights_that_determine_no_rotation_give_nan_where_traced():
+    """Traced weights cannot be checked: negative ones, or all zero (no rotation is
+    determined; SciPy returns an arbitrary one), give NaN, in that member only, and the
+    derivatives of the others stay finite."""
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(size=(5, 4)))
+    weights = jnp.asarray([[1.0, 2.0, 0.5, 1.0, 1.0], [1.0, -1.0, 1.0, 1.0, 1.0], [0.0] * 5])
+    out = jax.vmap(qj.mean, (None, 0))(q, weights)
+    np.testing.assert_allclose(out[0], qj.mean(q, weights=weights[0]), rtol=1e-12, atol=1e-12)
+    assert np.all(np.isfinite(out[0])) and np.all(np.isnan(out[1:]))
+    np.testing.assert_array_equal(jnp.isnan(jax.jit(qj.mean)(q, weights[2])), True)
+    grad = jax.grad(lambda q: jnp.nansum(jax.vmap(qj.mean, (None, 0))(q, weights)))(q)
+    assert np.all(np.isfinite(grad))
+    a, b = jnp.asarray(rng.normal(size=(4, 3))), jnp.asarray(rng.normal(size=(4, 3)))
+    for w in (jnp.asarray([1.0, -1.0, 1.0, 1.0]), jnp.zeros(4)):
+        rot, rssd = jax.jit(qj.align_vectors)(a, b, w)
+        assert np.all(np.isnan(rot)) and np.isnan(rssd)
+    rot, rssd = jax.jit(qj.align_vectors)(a[:1], b[:1], jnp.zeros(1))  # one pair
+    assert np.all(np.isnan(rot)) and np.isnan(rssd)
+    good, _ = jax.jit(qj.align_vectors)(a, b, jnp.ones(4))
+    assert np.all(np.isfinite(good))
