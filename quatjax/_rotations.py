@@ -122,10 +122,10 @@ def _top_eigvec_jvp(primals, tangents):
     return v, eigvec_tangent(k, v, dk)
 
 
-def _non_negative(weights, name: str = "weights") -> None:
+def _non_negative(weights) -> None:
     """Raise `ValueError` where concrete `weights` have a negative entry (as SciPy does);
     traced ones (inside a `jit`, `vmap` or `grad`) cannot be read, and the functions
-    that take them return NaN there instead (`_weighted_top_eigvec`)."""
+    that take them return NaN there instead (`_undetermined`)."""
     if weights is None:
         return
     try:
@@ -133,7 +133,13 @@ def _non_negative(weights, name: str = "weights") -> None:
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         return
     if w.dtype.kind in "biuf" and np.any(w < 0):
-        raise ValueError(f"`{name}` must be non-negative, got a smallest entry of {w.min()}.")
+        raise ValueError(f"`weights` must be non-negative, got a smallest entry of {w.min()}.")
+
+
+def _undetermined(w: Array, axis) -> Array:
+    """Where the weights `w` determine no rotation along `axis`: a negative one, or none
+    positive (NaN weights too)."""
+    return jnp.any(w < 0, axis=axis) | ~(jnp.sum(w, axis=axis) > 0)
 
 
 def _weighted_top_eigvec(k: Array, bad: Array) -> Array:
@@ -189,8 +195,7 @@ def mean(q: ArrayLike, weights: ArrayLike | None = None, axis: int = 0) -> Quate
                 f"shape {tuple(q.shape[:-1])} of `q`."
             ) from None
     m = jnp.sum((w[..., None, None] * q[..., :, None]) * q[..., None, :], axis=axes)
-    bad = jnp.any(w < 0, axis=axes) | ~(jnp.sum(w, axis=axes) > 0)
-    return _weighted_top_eigvec(m, bad)
+    return _weighted_top_eigvec(m, _undetermined(w, axes))
 
 
 @compiled(before=lambda a, b, weights=None: _non_negative(weights))
@@ -230,7 +235,7 @@ def align_vectors(
         same_dtype("a", a, "weights", w)
         if w.ndim == 0 or w.shape[-1] != n:
             raise ValueError(f"`weights` must have shape (..., {n}), got shape {tuple(w.shape)}.")
-    bad = jnp.any(w < 0, axis=-1) | ~(jnp.sum(w, axis=-1) > 0)
+    bad = _undetermined(w, -1)
     if n == 1:
         q = from_two_vectors(b[..., 0, :], a[..., 0, :])
         q = jnp.where(bad[..., None], jnp.nan, q)
