@@ -40,6 +40,11 @@ from ._base import Matrix, check_last, compiled
 
 _TERMS = 8  # Taylor terms of a, b and their derivatives below the threshold
 _COUNT = 8  # a, b and their first three derivatives
+# `series_table`: the Taylor series alone, to rounding for every `s` below the bound
+# (theta = 4); 15 terms, the first one left out below 5e-17 relative there (14 terms
+# left 1.9e-15 in `a`, against exact rationals on a grid of `s`)
+SERIES_BOUND = 16.0
+_WIDE_TERMS = 15
 _INVERSE_TERMS = 12  # Taylor terms of c below the threshold
 
 
@@ -57,14 +62,14 @@ _B = _bernoulli(2 * _INVERSE_TERMS)
 _C = [float(-((-1) ** n) * _B[2 * n] / factorial(2 * n)) for n in range(1, _INVERSE_TERMS + 1)]
 
 
-def _series_matrix() -> np.ndarray:
-    """`(_TERMS, _COUNT)`: column `2 j` (`2 j + 1`) holds the Taylor coefficients in `s`
+def _series_matrix(terms: int = _TERMS) -> np.ndarray:
+    """`(terms, _COUNT)`: column `2 j` (`2 j + 1`) holds the Taylor coefficients in `s`
     of the `j`-th derivative of `a` (`b`), exact rationals rounded once."""
-    a = [Fraction((-1) ** k, factorial(2 * k + 2)) for k in range(_TERMS + 3)]
-    b = [Fraction((-1) ** k, factorial(2 * k + 3)) for k in range(_TERMS + 3)]
-    out = np.zeros((_TERMS, _COUNT))
+    a = [Fraction((-1) ** k, factorial(2 * k + 2)) for k in range(terms + 3)]
+    b = [Fraction((-1) ** k, factorial(2 * k + 3)) for k in range(terms + 3)]
+    out = np.zeros((terms, _COUNT))
     for j in range(_COUNT // 2):
-        for k in range(_TERMS):
+        for k in range(terms):
             rising = factorial(k + j) // factorial(k)  # (k + 1) ... (k + j)
             out[k, 2 * j] = float(rising * a[k + j])
             out[k, 2 * j + 1] = float(rising * b[k + j])
@@ -72,6 +77,7 @@ def _series_matrix() -> np.ndarray:
 
 
 _SERIES = _series_matrix()
+_WIDE_SERIES = _series_matrix(_WIDE_TERMS)
 
 
 def _horner(coef: list[float], s: Array) -> Array:
@@ -126,6 +132,22 @@ def coefficient_table(s: Array, count: int = 4) -> tuple[Array, ...]:
         gs.append(-(0.5 * gs[-2] + (2 * j - 1) * gs[-1]) / (2.0 * t2))
         closed += [(0.5 * gs[-2] - j * closed[-2]) / t2, -(gs[-1] + j * closed[-1]) / t2]
     return tuple(jnp.where(small, p, q) for p, q in zip(series, closed[:count], strict=True))
+
+
+def series_table(s: Array, count: int = 4) -> tuple[Array, ...]:
+    """`coefficient_table(s, count)` by the Taylor series alone, for `0 <= s <
+    SERIES_BOUND` (`theta < 4`): `_WIDE_TERMS` terms per function by Horner's rule.
+
+    Against exact rationals at 320 values of `s` in `[0, 16)`, float64: within 8.8e-16
+    (relative) for `a`, 4.4e-16 for the others, where the two-branch table's closed
+    forms and their recurrences leave up to 3.1e-14, 3.6e-13, 1.6e-12 and 2.6e-11 in
+    `a''`, `b''`, `a'''` and `b'''`; float32: 4.0e-7 for `a` (cancellation of its
+    terms near the bound), 2.3e-7 for the others, against the table's 1.8e-6, 5.9e-6,
+    1.6e-5 and 1.3e-4 in those four. No cosine, sine, square root or division, so it is
+    cheap; but it is of no use above the bound (its terms grow like `s^k / (2k)!`),
+    which its caller checks (`splines._minimal._node_table`).
+    """
+    return tuple(_horner([float(c) for c in _WIDE_SERIES[:, j]], s) for j in range(count))
 
 
 def coefficients(s: Array) -> tuple[Array, Array, Array, Array]:

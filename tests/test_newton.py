@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 import quatjax as qj
 from quatjax import splines as qs
-from quatjax._jacobians import coefficient_table, coefficients
+from quatjax._jacobians import SERIES_BOUND, coefficient_table, coefficients, series_table
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import (
     CondensedFactors,
@@ -137,6 +137,37 @@ def test_coefficient_table_against_exact_series():
     err = np.max(np.abs(got - ref) / np.abs(ref), axis=0)
     # cancellation near the threshold grows with the derivative (the recurrences)
     np.testing.assert_array_less(err, [1e-13] * 4 + [1e-12] * 2 + [1e-10] * 2)
+
+    # the series alone (`series_table`), to rounding below its bound, in both dtypes
+    grid = np.float32([0.0, 1e-6, 0.5, 1.0, 2.4674, 4.0, 7.5, 9.87, 12.0, 15.0, 15.999])
+    grid = [float(s) for s in grid]  # float32 values, so that both dtypes take the same
+    ref = np.asarray([[exact(s, c // 2, 2 + c % 2) for c in range(8)] for s in grid])
+    for dtype, rtol in ((jnp.float64, 2e-15), (jnp.float32, 5e-7)):
+        got = np.stack(series_table(jnp.asarray(grid, dtype), 8), axis=-1).astype(np.float64)
+        np.testing.assert_array_less(np.abs(got - ref) / np.abs(ref), rtol)
+
+
+def test_node_table_takes_the_series_below_its_bound_for_the_whole_batch():
+    """`_minimal._node_table`: the series while every value of the call is below the
+    bound, the two-branch table otherwise, and under `jax.vmap` one choice for every
+    member (a `lax.cond` on an unbatched predicate, not a select of both), each member's
+    values its own to rounding whichever branch it takes."""
+    below = jnp.asarray([0.0, 0.3, 2.0, 15.9])
+    above = jnp.asarray([0.1, 3.0, 16.0, 30.0])
+    assert float(jnp.max(below)) < SERIES_BOUND <= float(jnp.max(above))
+    f = functools.partial(m._node_table, count=8)
+    for s, ref in ((below, series_table(below, 8)), (above, coefficient_table(above, 8))):
+        for got in (f(s), jax.jit(f)(s)):
+            for g, r in zip(got, ref, strict=True):
+                np.testing.assert_array_equal(g, r)
+    both = jnp.stack([below, above])
+    got = jax.vmap(f)(both)
+    ref = coefficient_table(both, 8)  # the member above takes the table for both
+    for g, r, t in zip(got, ref, series_table(below, 8), strict=True):
+        np.testing.assert_array_equal(g, r)
+        np.testing.assert_allclose(g[0], t, rtol=1e-12)  # the member below: to rounding
+    conds = [e for e in jax.make_jaxpr(jax.vmap(f))(both).eqns if e.primitive.name == "cond"]
+    assert [e.invars[0].aval.shape for e in conds] == [()]  # one branch for the batch
 
 
 def test_coefficient_derivatives_are_continuous_and_right():

@@ -95,7 +95,14 @@ from .._algebra import _mul
 from .._base import as_float, check_count
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
-from .._jacobians import _with_skew, coefficient_table, coefficients, inverse_coefficient
+from .._jacobians import (
+    SERIES_BOUND,
+    _with_skew,
+    coefficient_table,
+    coefficients,
+    inverse_coefficient,
+    series_table,
+)
 from .._rotations import rotate
 from ._banded import BlockTridiagonal, block_thomas
 from ._classic import _rel_log
@@ -118,7 +125,7 @@ from ._curve import (
     unflip,
     where_inputs_fail,
 )
-from ._newton import BlockNewton, minimise_members
+from ._newton import BlockNewton, _any_member, minimise_members
 from ._so3 import body_rates, right_jacobian_solve
 
 N_BUBBLES = 3
@@ -291,6 +298,30 @@ def _skew(w: Array) -> Array:
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
+def _node_table(s: Array, count: int) -> tuple[Array, ...]:
+    """`coefficient_table(s, count)` for the values `s = |r|^2` of a call's nodes: the
+    Taylor series alone (`series_table`) while every one (of every member, under
+    `jax.vmap`: `_newton._any_member`) is below `SERIES_BOUND`, as in every chart that is
+    not turned (`|r| <= |delta| / 2 <= pi / 2` at the keys), else the two-branch table,
+    through a `lax.cond` that stays a branch. Both compute the same functions (the
+    series is the closer, `series_table`), so whichever a batch takes, each member's
+    values are its own to rounding.
+
+    The table computes its series and its closed forms (a cosine, a sine, a square root
+    and divisions per node) and selects; the series alone made the gradient of 1007
+    segments 4.98 against 6.37 ms, and the jitted vmaps of 1000 fits of 20 keys
+    0.876x (random rotations) and 0.871x (60-degree walks) the time, in the same
+    steps (medians of the ratios of 7 alternating rounds in one process).
+    """
+    wide = _any_member(jnp.any(s >= SERIES_BOUND))
+    return jax.lax.cond(
+        wide,
+        functools.partial(coefficient_table, count=count),
+        functools.partial(series_table, count=count),
+        s,
+    )
+
+
 def _velocity_jacobian(r, v, k, kk, x, p, b, da, db) -> Array:
     """`d alpha / d r'` `(..., 3, 3)`: `2 q r^T + 2 p (-a' K + b' K^2) + b ([r']x K - [x]x)`
     with `K = [r]x`, `kk = K^2`, `x = r x r'`, `p = r . r'`, `q = -a' x + b' r x x`
@@ -315,7 +346,7 @@ def _node_alpha_jacobian(y: Array) -> Array:
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)[..., None]
-    table = coefficient_table(s[..., 0], 6)  # a, b, a', b', a'', b'' (one trace)
+    table = _node_table(s[..., 0], 6)  # a, b, a', b', a'', b'' (one trace)
     a, b, da, db = (c[..., None, None] for c in table[:4])
     k = _skew(r)
     kk = k @ k
@@ -408,7 +439,7 @@ def _node_alpha_gradient(y: Array, weight: Array) -> tuple[Array, Array]:
     v = [y[..., k] for k in range(3, 6)]
     acc = [y[..., k] for k in range(6, 9)]
     s = _dot3(r, r)
-    a, b, a1, b1, a2, b2 = keep(coefficient_table(s, 6))
+    a, b, a1, b1, a2, b2 = keep(_node_table(s, 6))
     x = _cross3(r, v)
     rx = _cross3(r, x)
     pp = _dot3(r, v)
@@ -556,7 +587,7 @@ def _node_alpha_hessian(y: Array, lam: Array) -> Array:
     """
     r, v, acc = y[..., 0:3], y[..., 3:6], y[..., 6:9]
     s = jnp.sum(r * r, axis=-1)
-    a, b, a1, b1, a2, b2, a3, b3 = coefficient_table(s, 8)
+    a, b, a1, b1, a2, b2, a3, b3 = _node_table(s, 8)
 
     def dot(p, q):
         return jnp.sum(p * q, axis=-1)
@@ -644,7 +675,7 @@ def _node_entries(y: Array, weight: Array) -> tuple[list, list]:
     v = keep([y[:, k] for k in range(3, 6)])
     acc = keep([y[:, k] for k in range(6, 9)])
     s = _dot3(r, r)
-    a, b, a1, b1, a2, b2, a3, b3 = keep(coefficient_table(s, 8))
+    a, b, a1, b1, a2, b2, a3, b3 = keep(_node_table(s, 8))
     x, rxa = _cross3(r, v), _cross3(r, acc)
     rx = _cross3(r, x)
     pp, qq, vv = keep((_dot3(r, v), _dot3(r, acc), _dot3(v, v)))
