@@ -309,9 +309,10 @@ def _node_table(s: Array, count: int) -> tuple[Array, ...]:
 
     The table computes its series and its closed forms (a cosine, a sine, a square root
     and divisions per node) and selects; the series alone made the gradient of 1007
-    segments 4.98 against 6.37 ms, and the jitted vmaps of 1000 fits of 20 keys
-    0.876x (random rotations) and 0.871x (60-degree walks) the time, in the same
-    steps (medians of the ratios of 7 alternating rounds in one process).
+    segments 4.98 against 6.37 ms, jitted fits of 1000 and 10^4 keys 0.90x and 0.91x
+    the time, and the jitted vmaps of 1000 fits of 20 keys 0.88x and 0.93x (random
+    rotations, two runs) and 0.87x (60-degree walks), in the same steps (medians of the
+    ratios of 7-9 alternating rounds in one process; docs/performance.md).
     """
     wide = _any_member(jnp.any(s >= SERIES_BOUND))
     return jax.lax.cond(
