@@ -18,7 +18,15 @@ from scipy.spatial.transform import Rotation
 
 import quatjax as qj
 from quatjax import splines as qs
-from quatjax._jacobians import SERIES_BOUND, coefficient_table, coefficients, series_table
+from quatjax._jacobians import (
+    INVERSE_BOUND,
+    SERIES_BOUND,
+    coefficient_table,
+    coefficients,
+    inverse_coefficient,
+    inverse_series,
+    series_table,
+)
 from quatjax.splines import _minimal as m
 from quatjax.splines._banded import (
     CondensedFactors,
@@ -145,6 +153,65 @@ def test_coefficient_table_against_exact_series():
     for dtype, rtol in ((jnp.float64, 2e-15), (jnp.float32, 5e-7)):
         got = np.stack(series_table(jnp.asarray(grid, dtype), 8), axis=-1).astype(np.float64)
         np.testing.assert_array_less(np.abs(got - ref) / np.abs(ref), rtol)
+
+
+def test_inverse_series_against_exact_series():
+    """`c(s)` of `J_r^-1` by its series alone (`inverse_series`), to rounding below its
+    bound, against the closed form's exact series (Bernoulli numbers, 60 terms), in both
+    dtypes; the closed form there as well."""
+    from quatjax._jacobians import _bernoulli
+
+    bern = _bernoulli(120)
+    coef = [-((-1) ** n) * bern[2 * n] / factorial(2 * n) for n in range(1, 61)]
+    grid = [float(s) for s in np.float32([0.0, 1e-6, 0.5, 1.0, 2.4674, 3.0, 3.999])]
+    ref = np.asarray([float(sum(c * Fraction(s) ** k for k, c in enumerate(coef))) for s in grid])
+    for dtype, rtol in ((jnp.float64, 5e-16), (jnp.float32, 2e-7)):
+        s = jnp.asarray(grid, dtype)
+        for got in (inverse_series(s), inverse_coefficient(s)):
+            got = np.asarray(got, np.float64)
+            np.testing.assert_array_less(np.abs(got - ref) / ref, 10 * rtol)
+        err = np.abs(np.asarray(inverse_series(s), np.float64) - ref) / ref
+        np.testing.assert_array_less(err, rtol)
+    assert INVERSE_BOUND <= SERIES_BOUND  # the ends' a, b come from `series_table` too
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_end_rates_equal_the_vjp_of_the_end_data(dtype):
+    """`_minimal._end_rates` (the gradient's end data, per component, its transpose by
+    hand) against `jax.vjp` of `_end_data`, with every end below the series' bound and
+    with some above it (the closed forms), alone and under `jax.vmap` with one member
+    of each."""
+    rng = np.random.default_rng(3)
+    count = 40
+    tol = 1e-13 if dtype == jnp.float64 else 2e-5
+    zs = []
+    for size in (1.0, 5.0):  # |delta| up to ~1.7, then up to ~8.5: |rho|^2 above 4
+        z = rng.normal(size=(count, m._Z_SIZE)) * 0.5
+        z[:, m._Z_DELTA] = rng.normal(size=(count, 3)) * size / np.sqrt(3)
+        z[:, -1] = rng.uniform(0.5, 2.0, count)
+        zs.append(jnp.asarray(z, dtype))
+    cot = tuple(jnp.asarray(rng.normal(size=(2, count, 3)), dtype) for _ in range(2))
+    below, above = (float(jnp.max(jnp.sum((0.5 * z[:, m._Z_DELTA]) ** 2, -1))) for z in zs)
+    assert below < INVERSE_BOUND < above
+
+    def both(z):
+        rates, transpose = m._end_rates(z)
+        return rates, transpose(*cot)
+
+    def reference(z):
+        rho, w, a = m._ends(z)
+        rates, vjp = jax.vjp(lambda w, a: m._end_data(rho, w, a), w, a)
+        return rates, vjp(cot)
+
+    def close(got, ref):
+        for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+            np.testing.assert_allclose(g, r, rtol=tol, atol=tol * float(jnp.max(jnp.abs(r))))
+
+    for z in zs:
+        close(both(z), reference(z))
+    batched = jax.vmap(both)(jnp.stack(zs))
+    for i, z in enumerate(zs):
+        close(jax.tree.map(lambda a, i=i: a[i], batched), both(z))
 
 
 def test_node_table_takes_the_series_below_its_bound_for_the_whole_batch():

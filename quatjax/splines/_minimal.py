@@ -96,11 +96,13 @@ from .._base import as_float, check_count
 from .._conversions import to_matrix
 from .._expmap import _exp_pure
 from .._jacobians import (
+    INVERSE_BOUND,
     SERIES_BOUND,
     _with_skew,
     coefficient_table,
     coefficients,
     inverse_coefficient,
+    inverse_series,
     series_table,
 )
 from .._rotations import rotate
@@ -221,6 +223,70 @@ def _ends(z: Array) -> tuple[Array, Array, Array]:
     rho = jnp.stack([-half, half])
     w = jnp.stack([z[:, 0:3], z[:, BLOCK : BLOCK + 3]])
     return rho, w, jnp.stack([z[:, 3:6], z[:, BLOCK + 3 : SEGMENT]])
+
+
+def _end_table(s: Array) -> tuple[Array, Array, Array, Array]:
+    """`(b, a', b', c)` at the values `s = |rho|^2` of a call's segment ends: their
+    Taylor series alone (`series_table`, `inverse_series`) while every one (of every
+    member under `jax.vmap`, as `_node_table`) is below `INVERSE_BOUND`, as in every
+    chart that is not turned (`|rho| = |delta| / 2 <= pi / 2`), else the two-branch
+    forms."""
+
+    def closed(s):
+        return (*coefficient_table(s, 4)[1:], inverse_coefficient(s))
+
+    def series(s):
+        return (*series_table(s, 4)[1:], inverse_series(s))
+
+    return jax.lax.cond(_any_member(jnp.any(s >= INVERSE_BOUND)), closed, series, s)
+
+
+def _end_rates(z: Array):
+    """`(rdot, rddot)` `(2, S, 3)` of `_end_data` at both ends of the segments `z`, and
+    `transpose(m_rdot, m_rddot) -> (m_omega, m_alpha)`, the transpose of their derivative
+    in the keys' `(omega, alpha)` (`jax.vjp` of `_end_data` in those), for the gradient.
+
+    Per component on the segments as rows (the component axis first), with `D =
+    J_r(rho)^-1` (`D v = v + rho x v / 2 + c rho x (rho x v)`, `D^T` with `-1/2`):
+    `rdot = D omega`, `rddot = D (alpha - C(rdot))`, `C(v) = 2 p q + b v x x` with
+    `x = rho x v`, `p = rho . v`, `q = -a' x + b' rho x x` (`_so3.body_rates` at `r'' =
+    0`), so `m_alpha = D^T m_rddot` and `m_omega = D^T (m_rdot - A^T m_alpha)`, with
+    `A^T u = 2 (u . q) rho - 2 p a' u x rho + 2 p b' rho x (rho x u) + b x x u + b (u x
+    v) x rho` (`A = dC / dv`). Equal to `jax.vjp` of `_end_data` to rounding
+    (`tests/test_newton.py`).
+    """
+    zt = z.T
+    half = [0.5 * zt[BLOCK + 6 + k] for k in range(3)]
+    r = [jnp.stack([-c, c]) for c in half]  # (2, S) per component
+    w = [jnp.stack([zt[k], zt[BLOCK + k]]) for k in range(3)]
+    acc = [jnp.stack([zt[3 + k], zt[BLOCK + 3 + k]]) for k in range(3)]
+    b, a1, b1, c = _end_table(_dot3(r, r))
+
+    def solve(v, sign):  # D v (sign 1), D^T v (sign -1)
+        rv = _cross3(r, v)
+        rrv = _cross3(r, rv)
+        return [v[k] + sign * 0.5 * rv[k] + c * rrv[k] for k in range(3)]
+
+    rdot = solve(w, 1.0)
+    x = _cross3(r, rdot)
+    p = _dot3(r, rdot)
+    q = [-a1 * x[k] + b1 * rx for k, rx in enumerate(_cross3(r, x))]
+    vx = _cross3(rdot, x)
+    rddot = solve([acc[k] - 2.0 * p * q[k] - b * vx[k] for k in range(3)], 1.0)
+
+    def transpose(m_rdot: Array, m_rddot: Array) -> tuple[Array, Array]:
+        m1 = [m_rdot[..., k] for k in range(3)]
+        u = solve([m_rddot[..., k] for k in range(3)], -1.0)  # m_alpha
+        uq, uxr, xu = _dot3(u, q), _cross3(u, r), _cross3(x, u)
+        rru, uvr = _cross3(r, _cross3(r, u)), _cross3(_cross3(u, rdot), r)
+        at = [
+            2.0 * uq * r[k] - 2.0 * p * a1 * uxr[k] + 2.0 * p * b1 * rru[k] + b * (xu[k] + uvr[k])
+            for k in range(3)
+        ]
+        m_w = solve([m1[k] - at[k] for k in range(3)], -1.0)
+        return jnp.stack(m_w, axis=-1), jnp.stack(u, axis=-1)
+
+    return (jnp.stack(rdot, axis=-1), jnp.stack(rddot, axis=-1)), transpose
 
 
 def _end(x: Array) -> Array:
@@ -874,7 +940,8 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     `dE / d y_g = A_g^T l_g` at every node (`_node_alpha_gradient`), back to the `DATA`
     data of the basis (`dE / d data_m = sum_g phi_m(u_g) dE / d y_g`, with the `1/h`
     per u-derivative), then to the unknowns: the bubbles directly, each key's `omega`
-    and `alpha` through the vector-Jacobian product of its end's `_end_data`. At
+    and `alpha` through the transposed derivative of its end's `_end_data` (by hand,
+    `_end_rates`: fits 0.90-0.98x the time of `jax.vjp` of `_end_data`, docs/performance.md). At
     999 segments (alternating runs): 3.9 ms against 5.6 with the right end's
     Jacobian `(6, 9)` by forward mode and the per-node `dy / d unknowns` of the
     Hessian; reverse mode through `_node_alpha` instead of the node Jacobian: 4.4
@@ -885,8 +952,7 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     _, weights = gauss_legendre(QUAD_ORDER, z.dtype)
     h = z[:, -1]
     hh = h[:, None]
-    rho, w, a = _ends(z)
-    (rdot, rddot), end_vjp = jax.vjp(lambda w, a: _end_data(rho, w, a), w, a)
+    (rdot, rddot), end_vjp = _end_rates(z)
     basis = _basis_at_nodes()
     scale, y = _node_values(z, basis, _hermite_data(z, rdot, rddot))
     ys = y.reshape(*y.shape[:2], 9)
@@ -895,7 +961,7 @@ def _segment_gradient(z: Array) -> tuple[Array, Array]:
     gd = _from_nodes(basis, scale, grad_y.reshape(y.shape))  # dE / d data
     h3 = h[:, None, None]
     g_w, g_a = end_vjp(
-        ((h3 * gd[:, (1, 4)]).swapaxes(0, 1), (h3 * h3 * gd[:, (2, 5)]).swapaxes(0, 1))
+        (h3 * gd[:, (1, 4)]).swapaxes(0, 1), (h3 * h3 * gd[:, (2, 5)]).swapaxes(0, 1)
     )
     res = (jnp.sqrt(sw2)[..., None] * alpha).reshape(z.shape[0], -1)
     grad = [g_w[0], g_a[0], *gd[:, 6:DATA].swapaxes(0, 1), g_w[1], g_a[1]]
