@@ -225,12 +225,21 @@ def _ends(z: Array) -> tuple[Array, Array, Array]:
     return rho, w, jnp.stack([z[:, 3:6], z[:, BLOCK + 3 : SEGMENT]])
 
 
+def _series_below(bound: float, series, closed, s: Array):
+    """`series(s)` while every value of `s` in the call (of every member, under
+    `jax.vmap`: `_newton._any_member`) is below `bound`, else `closed(s)`: a `lax.cond`
+    whose predicate is one for a vmapped batch, so that it stays a branch (a predicate
+    per member would make it a select that runs both). The two compute the same
+    functions to rounding, so each member's values are its own whichever the batch
+    takes (`_node_table`, `_end_table`)."""
+    return jax.lax.cond(_any_member(jnp.any(s >= bound)), closed, series, s)
+
+
 def _end_table(s: Array) -> tuple[Array, Array, Array, Array]:
     """`(b, a', b', c)` at the values `s = |rho|^2` of a call's segment ends: their
-    Taylor series alone (`series_table`, `inverse_series`) while every one (of every
-    member under `jax.vmap`, as `_node_table`) is below `INVERSE_BOUND`, as in every
-    chart that is not turned (`|rho| = |delta| / 2 <= pi / 2`), else the two-branch
-    forms."""
+    Taylor series alone (`series_table`, `inverse_series`) while every one is below
+    `INVERSE_BOUND`, as in every chart that is not turned (`|rho| = |delta| / 2 <= pi /
+    2`), else the two-branch forms (`_series_below`)."""
 
     def closed(s):
         return (*coefficient_table(s, 4)[1:], inverse_coefficient(s))
@@ -238,7 +247,7 @@ def _end_table(s: Array) -> tuple[Array, Array, Array, Array]:
     def series(s):
         return (*series_table(s, 4)[1:], inverse_series(s))
 
-    return jax.lax.cond(_any_member(jnp.any(s >= INVERSE_BOUND)), closed, series, s)
+    return _series_below(INVERSE_BOUND, series, closed, s)
 
 
 def _end_rates(z: Array):
@@ -368,10 +377,8 @@ def _node_table(s: Array, count: int) -> tuple[Array, ...]:
     """`coefficient_table(s, count)` for the values `s = |r|^2` of a call's nodes: the
     Taylor series alone (`series_table`) while every one (of every member, under
     `jax.vmap`: `_newton._any_member`) is below `SERIES_BOUND`, as in every chart that is
-    not turned (`|r| <= |delta| / 2 <= pi / 2` at the keys), else the two-branch table,
-    through a `lax.cond` that stays a branch. Both compute the same functions (the
-    series is the closer, `series_table`), so whichever a batch takes, each member's
-    values are its own to rounding.
+    not turned (`|r| <= |delta| / 2 <= pi / 2` at the keys), else the two-branch table
+    (`_series_below`; the series is the closer of the two, `series_table`).
 
     The table computes its series and its closed forms (a cosine, a sine, a square root
     and divisions per node) and selects; the series alone made the gradient of 1007
@@ -380,11 +387,10 @@ def _node_table(s: Array, count: int) -> tuple[Array, ...]:
     rotations, two runs) and 0.87x (60-degree walks), in the same steps (medians of the
     ratios of 7-9 alternating rounds in one process; docs/performance.md).
     """
-    wide = _any_member(jnp.any(s >= SERIES_BOUND))
-    return jax.lax.cond(
-        wide,
-        functools.partial(coefficient_table, count=count),
+    return _series_below(
+        SERIES_BOUND,
         functools.partial(series_table, count=count),
+        functools.partial(coefficient_table, count=count),
         s,
     )
 
