@@ -15,7 +15,9 @@ A greedy descent over a discrete choice: its result is a winding that no single
 interval's turn improves, not the least `J` over all windings (turns that pay only
 together can be missed). Each round is one vmapped fit of `(n - 1) len(ways)` key sets
 of `n` keys (the turns are data: one compiled program for every round), so a round
-costs `O(n^2)` segments: meant for tens to a few hundred keys.
+costs `O(n^2)` segments: meant for tens to a few hundred keys. For few keys,
+`method="exhaustive"` fits every winding instead (`3^(n-1)` with both ways, in vmapped
+batches) and returns the least `J` over all of them.
 
 The second start. At large steps the other way round is about as long as the shorter
 one (`2 pi - |d|` against `|d|`) but spins the other way, so that which intervals to
@@ -49,6 +51,9 @@ from jaxtyping import Array, ArrayLike, Float
 from ._curve import energy
 from ._minimal import TURNS, MinimalAcceleration, _turns_valid, fit_minimal_acceleration
 
+# windings per vmapped fit of `search_turns(method="exhaustive")`
+_EXHAUSTIVE_BATCH = 729
+
 
 def search_turns(
     times: ArrayLike,
@@ -59,22 +64,36 @@ def search_turns(
     max_rounds: int | None = None,
     rtol: float = 1e-6,
     trial_steps: int = 32,
+    method: str = "descent",
+    max_windings: int = 3**8,
     **fit_kwargs: Any,
 ) -> tuple[Float[Array, " n-1"], MinimalAcceleration]:
     """Search the ways round (`fit_minimal_acceleration`'s `turns`) for lower `J`.
 
-    Greedy descents (module docstring), from every interval the shorter way (the
-    default fit) and from every interval turned the other way round (`turns = -1`): each
-    round fits, in one vmapped call, every winding that differs from the current one on
-    one interval (its other ways of the shorter one and `ways`), and keeps the one of
-    least `J` (`energy` of the fit) where it is lower by more than `rtol` relative; a
-    descent stops when none is, and the least `J` of the descents is returned.
+    By default (`method="descent"`), greedy descents (module docstring), from every
+    interval the shorter way (the default fit) and from every interval turned the other
+    way round (`turns = -1`): each round fits, in one vmapped call, every winding that
+    differs from the current one on one interval (its other ways of the shorter one and
+    `ways`), and keeps the one of least `J` (`energy` of the fit) where it is lower by
+    more than `rtol` relative; a descent stops when none is, and the least `J` of the
+    descents is returned.
     Intervals whose key step is below 0.1 rad stay the shorter way.
 
     The result no single interval's turn improves; it is not always the least `J` over
     all windings, which are `3^(n-1)`. A round fits `(n - 1) len(ways)` key sets of `n`
     keys: meant for tens to a few hundred keys. It runs eagerly (its rounds are a
     Python loop on the fits' energies).
+
+    With `method="exhaustive"`, every winding is fitted (each turnable interval the
+    shorter way or one of `ways`: `(1 + len(ways))^m` windings for `m` turnable
+    intervals, in vmapped fits of at most 729 windings, one compiled program), and the
+    least `J` of the converged fits is returned: the least `J` over all windings, for
+    few keys (`max_windings` bounds the count). A winding whose trial does not converge
+    in `trial_steps` is not a candidate, and a vmapped chunk of trials runs as many
+    steps as its slowest member, so the hard windings set the cost: on a 2-core CPU,
+    the 243 windings of 6 keys took 1.8-2.6 s after a first call that compiles (33 s),
+    the 2187 of 8 keys 18-23 s (16 random walks at 90-175 degrees, where the descent
+    took 0.9-3.0 s and missed the least `J` on three, by 1.11-1.13x).
 
     **Arguments:**
 
@@ -87,9 +106,15 @@ def search_turns(
       round; with -1 in `ways` only); `("shorter",)` takes a third to a half of the time.
     - `max_rounds`: at most this many changes in each descent (`None`: until none lowers
       `J`; `0`: the default fit).
-    - `rtol`: the least relative decrease of `J` that a change must bring.
+    - `rtol`: the least relative decrease of `J` that a change must bring (with
+      `method="exhaustive"`, that a winding must bring against the shorter way), and
+      more than `J`'s rounding (where `J` is near zero, as for two keys).
     - `trial_steps`: the solver's step limit in the trials (a vmapped fit runs as many
       steps as its slowest member; a trial that has not converged is not kept).
+    - `method`: `"descent"` (the greedy descents) or `"exhaustive"` (every winding;
+      `starts` and `max_rounds` serve the descent only).
+    - `max_windings`: the most windings `method="exhaustive"` fits; more raise a
+      `ValueError` (the default, `3^8`, is every winding of 9 keys with both `ways`).
     - `**fit_kwargs`: passed to every fit (`start_velocity`, `end_velocity`, `solver`,
       `max_steps`, `pieces`); the search fits with `throw=False` (bad input still
       raises) and keeps converged fits only (an unsolved default fit is no bound).
@@ -118,6 +143,10 @@ def search_turns(
         raise ValueError(f"`trial_steps` must be a positive integer, got {trial_steps!r}.")
     if not (isinstance(rtol, (int, float)) and 0.0 <= rtol < 1.0):
         raise ValueError(f"`rtol` must be a number in [0, 1), got {rtol!r}.")
+    if method not in ("descent", "exhaustive"):
+        raise ValueError(f'`method` must be "descent" or "exhaustive", got {method!r}.')
+    if isinstance(max_windings, bool) or not isinstance(max_windings, int) or max_windings < 1:
+        raise ValueError(f"`max_windings` must be a positive integer, got {max_windings!r}.")
     if any(isinstance(x, jax.core.Tracer) for x in (times, keys, *fit_kwargs.values())):
         raise ValueError("`search_turns` runs eagerly: call it outside `jit` and `vmap`.")
 
@@ -127,6 +156,13 @@ def search_turns(
 
     curve = fit(None, throw=False)  # the shorter way: raises on bad input, as the fit does
     dtype = curve.keys.dtype
+    # Where J is at its rounding (two keys with natural ends, J = 0 every way round), a
+    # change must lower it by more than that as well: ~eps sum_i (2 pi / h_i)^2 / h_i,
+    # the rounding of the energy of rates up to 2 pi / h_i on each interval. (Without it
+    # two keys at 150 degrees were turned the other way round for J 8.6e-29 against
+    # 1.8e-28.) Far below `rtol` J wherever J is not near zero.
+    h = np.diff(np.asarray(curve.times, np.float64))
+    floor = 10.0 * np.finfo(dtype).eps * float(np.sum((2.0 * np.pi / h) ** 2 / h))
     n = np.shape(times)[0]
     # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
     turnable = np.asarray(_turns_valid(jnp.asarray(keys, dtype), jnp.full((n - 1,), -1, dtype)))
@@ -138,7 +174,35 @@ def search_turns(
         ok = np.asarray(curves.result == optx.RESULTS.successful) & np.isfinite(j)
         return np.where(ok, j, np.inf)
 
+    def solved_energy(c):  # (an unsolved fit is no bound)
+        return float(energy(c)) if bool(c.result == optx.RESULTS.successful) else np.inf
+
     values = (0, *ways)  # an interval's ways: the shorter one and `ways`
+    if method == "exhaustive":
+        free = np.flatnonzero(turnable)
+        count = len(values) ** len(free)
+        if count > max_windings:
+            raise ValueError(
+                f"`method='exhaustive'` would fit {count} windings ({len(values)} ways on "
+                f"each of {len(free)} turnable intervals), more than `max_windings` = "
+                f"{max_windings}: raise it, or use `method='descent'`."
+            )
+        windings = np.zeros((count, n - 1), dtype)
+        if len(free):  # every combination, the shorter way (all zeros) first
+            grid = np.meshgrid(*[np.asarray(values, dtype)] * len(free), indexing="ij")
+            windings[:, free] = np.stack(grid, axis=-1).reshape(count, len(free))
+        size = min(count, _EXHAUSTIVE_BATCH)  # (one program: the last batch padded)
+        energies = []
+        for lo in range(0, count, size):
+            part = windings[lo : lo + size]
+            part = np.concatenate([part, np.repeat(part[-1:], size - len(part), axis=0)])
+            energies.append(trial_fits(part)[: min(size, count - lo)])
+        energies = np.concatenate(energies)
+        energies[0] = min(energies[0], solved_energy(curve))  # the default fit's own
+        pick = int(np.argmin(energies))  # (a tie: the first, the shorter way's)
+        if not energies[pick] < energies[0] * (1.0 - rtol) - floor:
+            return jnp.asarray(windings[0]), curve
+        return jnp.asarray(windings[pick]), fit(windings[pick], throw=False)
 
     def descend(turns, best):
         rounds = 0
@@ -153,14 +217,11 @@ def search_turns(
             j_trials = trial_fits(trials)
             j_trials = np.where(np.any(trials != turns[None], axis=1), j_trials, np.inf)
             pick = int(np.argmin(j_trials))
-            if not j_trials[pick] < best * (1.0 - rtol):
+            if not j_trials[pick] < best * (1.0 - rtol) - floor:
                 break
             turns, best = trials[pick], float(j_trials[pick])
             rounds += 1
         return turns, best
-
-    def solved_energy(c):  # (an unsolved fit is no bound)
-        return float(energy(c)) if bool(c.result == optx.RESULTS.successful) else np.inf
 
     zero = np.zeros((n - 1,), dtype)
     found = []
@@ -172,7 +233,11 @@ def search_turns(
         found.append(descend(other, solved_energy(fit(other, throw=False))))
     if not found:  # only ("other",), where no interval can turn: the default fit
         found.append((zero, np.inf))
-    turns, _ = min(found, key=lambda f: f[1])  # (a tie: the first, the shorter way's)
+    # the shorter way's descent unless the other's is lower by the same margin as a change
+    turns, best = found[0]
+    for other_turns, j in found[1:]:
+        if j < best * (1.0 - rtol) - floor:  # (an unsolved best, inf, gives way)
+            turns, best = other_turns, j
     if np.any(turns != 0):
         curve = fit(turns, throw=False)
     return jnp.asarray(turns), curve
