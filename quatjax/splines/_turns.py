@@ -161,7 +161,7 @@ def search_turns(
     # the rounding of the energy of rates up to 2 pi / h_i on each interval. (Without it
     # two keys at 150 degrees were turned the other way round for J 8.6e-29 against
     # 1.8e-28.) Far below `rtol` J wherever J is not near zero.
-    h = np.diff(np.asarray(curve.times, np.float64))
+    h = np.diff(np.asarray(times, np.float64))  # (the keys' intervals, not pieces' knots)
     floor = 10.0 * np.finfo(dtype).eps * float(np.sum((2.0 * np.pi / h) ** 2 / h))
     n = np.shape(times)[0]
     # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
