@@ -68,39 +68,20 @@ def _fewer_garbage_collections():
 
 
 def _one_cache_for_the_run(config):
-    """A persistent compilation cache for the run, empty at its start, one folder per
-    test worker.
+    """One persistent compilation cache for the whole run, empty at its start.
 
-    Set in the controlling process before the test workers start, so that each worker,
-    and the notebooks' kernels and the CLI's subprocesses that it starts (which inherit
-    its environment), reuse each other's compiled programs of equal shapes: eager ops
-    and curve evaluations, the primitives of eager derivative towers (the tutorials ran
-    in 240 s of worker time instead of 418 s in one pair of runs, with one folder for
-    the whole run), eager fits. Programs with host callbacks (a fit's `equinox.error_if`
-    checks inside a `jit`) are never cached. A user's own `JAX_COMPILATION_CACHE_DIR`
-    is left alone.
-
-    One folder per worker, because a worker and the processes it starts run one at a
-    time, but two workers do not: JAX writes an entry in place, without a lock unless
-    the cache has a size limit, and one worker crashed with a segmentation fault in
-    `compilation_cache.get_executable_and_time` when the run shared one folder
-    (`test_integrate.py::test_gradients`, one clean-clone run), reading a program that
-    the other process was writing. (A size limit takes a file lock, but its every write
-    then lists and reads every entry of the cache to size it, and a run writes thousands.)
+    Set in the controlling process before the test workers start, so that the workers,
+    the notebooks' kernels and the CLI's subprocesses (which all inherit the
+    environment) reuse each other's compiled programs of equal shapes: eager ops and
+    curve evaluations, the primitives of eager derivative towers (the tutorials ran
+    in 240 s of worker time instead of 418 s in one pair of runs), eager fits. Programs
+    with host callbacks (a fit's `equinox.error_if` checks inside a `jit`) are never
+    cached. A user's own `JAX_COMPILATION_CACHE_DIR` is left alone.
     """
-    base = os.environ.get("QUATJAX_TEST_JAX_CACHE")
-    if hasattr(config, "workerinput"):
-        if base and os.environ.get("JAX_COMPILATION_CACHE_DIR") == base:
-            path = os.path.join(base, config.workerinput["workerid"])
-            os.makedirs(path, exist_ok=True)
-            os.environ["JAX_COMPILATION_CACHE_DIR"] = path
-            jax.config.update("jax_compilation_cache_dir", path)
-        return
-    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+    if hasattr(config, "workerinput") or "JAX_COMPILATION_CACHE_DIR" in os.environ:
         return
     path = tempfile.mkdtemp(prefix="quatjax-tests-jax-cache-")
     config._quatjax_cache = path
-    os.environ["QUATJAX_TEST_JAX_CACHE"] = path
     os.environ["JAX_COMPILATION_CACHE_DIR"] = path
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
