@@ -10,30 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache
 
 import quatjax as qj
 from quatjax import splines as qs
 
 from .helpers import assert_rot_close, check_grads_3ways, random_quats
 from .test_splines import walk
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _without_the_persistent_cache():
-    """This file compiles its programs itself, outside the run's persistent compilation
-    cache (`tests/conftest.py`): twice, in two clean-clone runs of the suite, a worker
-    crashed with a segmentation fault in `test_gradients[world]`, inside JAX's
-    `compilation_cache.get_executable_and_time` deserialising a cached program that an
-    earlier test or notebook of the run had written (the file alone, run twice on one
-    cache folder, loads its own programs without fault; not found further)."""
-    enabled = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()
-    yield
-    jax.config.update("jax_enable_compilation_cache", enabled)
-    compilation_cache.reset_cache()
-
 
 A = jnp.array([0.3, -0.2, 0.5])
 B = jnp.array([1.0, 0.4, -0.7])
