@@ -177,7 +177,32 @@ def search_turns(
     def solved_energy(c):  # (an unsolved fit is no bound)
         return float(energy(c)) if bool(c.result == optx.RESULTS.successful) else np.inf
 
+    def lowers(j, best):  # by more than `rtol` and J's rounding (an unsolved best gives way)
+        return j < best * (1.0 - rtol) - floor
+
     values = (0, *ways)  # an interval's ways: the shorter one and `ways`
+
+    def descend(turns, best):
+        rounds = 0
+        while max_rounds is None or rounds < max_rounds:
+            # every winding one interval away (each interval's other ways: of the shorter
+            # way and `ways`); an interval that cannot turn keeps its way
+            trials = np.repeat(turns[None], len(ways) * (n - 1), axis=0)
+            for i in range(n - 1):
+                others = [w for w in values if w != turns[i]][: len(ways)]
+                for j, w in enumerate(others):
+                    trials[i + j * (n - 1), i] = w if turnable[i] else turns[i]
+            j_trials = trial_fits(trials)
+            j_trials = np.where(np.any(trials != turns[None], axis=1), j_trials, np.inf)
+            pick = int(np.argmin(j_trials))
+            if not lowers(j_trials[pick], best):
+                break
+            turns, best = trials[pick], float(j_trials[pick])
+            rounds += 1
+        return turns, best
+
+    zero = np.zeros((n - 1,), dtype)
+    found = []
     if method == "exhaustive":
         free = np.flatnonzero(turnable)
         count = len(values) ** len(free)
@@ -200,43 +225,21 @@ def search_turns(
         energies = np.concatenate(energies)
         energies[0] = min(energies[0], solved_energy(curve))  # the default fit's own
         pick = int(np.argmin(energies))  # (a tie: the first, the shorter way's)
-        if not energies[pick] < energies[0] * (1.0 - rtol) - floor:
-            return jnp.asarray(windings[0]), curve
-        return jnp.asarray(windings[pick]), fit(windings[pick], throw=False)
-
-    def descend(turns, best):
-        rounds = 0
-        while max_rounds is None or rounds < max_rounds:
-            # every winding one interval away (each interval's other ways: of the shorter
-            # way and `ways`); an interval that cannot turn keeps its way
-            trials = np.repeat(turns[None], len(ways) * (n - 1), axis=0)
-            for i in range(n - 1):
-                others = [w for w in values if w != turns[i]][: len(ways)]
-                for j, w in enumerate(others):
-                    trials[i + j * (n - 1), i] = w if turnable[i] else turns[i]
-            j_trials = trial_fits(trials)
-            j_trials = np.where(np.any(trials != turns[None], axis=1), j_trials, np.inf)
-            pick = int(np.argmin(j_trials))
-            if not j_trials[pick] < best * (1.0 - rtol) - floor:
-                break
-            turns, best = trials[pick], float(j_trials[pick])
-            rounds += 1
-        return turns, best
-
-    zero = np.zeros((n - 1,), dtype)
-    found = []
-    if "shorter" in starts or max_rounds == 0:
-        found.append(descend(zero, solved_energy(curve)))
-    if "other" in starts and -1 in ways and max_rounds != 0 and np.any(turnable):
-        other = np.where(turnable, -1.0, 0.0).astype(dtype)
-        # (the default fit's program: the turns are data)
-        found.append(descend(other, solved_energy(fit(other, throw=False))))
-    if not found:  # only ("other",), where no interval can turn: the default fit
-        found.append((zero, np.inf))
-    # the shorter way's descent unless the other's is lower by the same margin as a change
+        found = [(windings[0], energies[0]), (windings[pick], energies[pick])]
+    else:
+        if "shorter" in starts or max_rounds == 0:
+            found.append(descend(zero, solved_energy(curve)))
+        if "other" in starts and -1 in ways and max_rounds != 0 and np.any(turnable):
+            other = np.where(turnable, -1.0, 0.0).astype(dtype)
+            # (the default fit's program: the turns are data)
+            found.append(descend(other, solved_energy(fit(other, throw=False))))
+        if not found:  # only ("other",), where no interval can turn: the default fit
+            found.append((zero, np.inf))
+    # the first found (the shorter way's, where it was searched) unless another is lower
+    # by the same margin as a change
     turns, best = found[0]
     for other_turns, j in found[1:]:
-        if j < best * (1.0 - rtol) - floor:  # (an unsolved best, inf, gives way)
+        if lowers(j, best):
             turns, best = other_turns, j
     if np.any(turns != 0):
         curve = fit(turns, throw=False)
