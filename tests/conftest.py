@@ -134,3 +134,39 @@ def pytest_collection_modifyitems(config, items):
         return rank.get(path, len(rank))
 
     items.sort(key=file_rank)  # stable: a file's tests keep their order
+
+
+# A test worker keeps every program it compiled (JAX's caches hold them), and each
+# compiled CPU program holds a few memory maps of its own (3 for a trivial one; the
+# search tests of test_turns.py add ~7000, the whole file ~8000 in one process). Linux
+# caps a process at `vm.max_map_count` maps (65530 by default); at the cap LLVM's
+# code memory cannot be mapped, XLA logs "LLVM compilation error: Cannot allocate
+# memory" and the process dies of a segmentation fault (a process that filled its maps
+# to 65300 and then compiled small programs crashed after ~50 of them). A worker that
+# runs half the suite came there: three runs crashed, in compiling or loading a
+# program of test_integrate.py, once the exhaustive search's tests were added. So a
+# worker past half the cap drops its compiled programs (`jax.clear_caches()`, which
+# took a process of 600 small programs from 2306 maps back to 530), between tests.
+_MAPS = "/proc/self/maps"
+
+
+def _map_limit() -> int | None:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):  # not Linux
+        return None
+
+
+_MAP_LIMIT = _map_limit()
+
+
+def _map_count() -> int:
+    with open(_MAPS, "rb") as f:
+        return sum(1 for _ in f)
+
+
+def pytest_runtest_teardown(item, nextitem):
+    if _MAP_LIMIT is not None and _map_count() > _MAP_LIMIT // 2:
+        jax.clear_caches()
+        gc.collect()

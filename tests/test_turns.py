@@ -178,7 +178,8 @@ def test_search_turns_from_both_starts_reaches_the_least_j_of_every_winding():
     """On the 150-degree walk of 6 keys (seed 0) the descent from the shorter way stops at
     one interval turned (J 199.59, measured), where four intervals turned the other way
     round together give the least J of all 3^5 windings (82.33); the descent from every
-    interval turned reaches it (`_turns` module docstring: 16 of 16 such walks)."""
+    interval turned reaches it (`_turns` module docstring: 16 of 16 such walks), and so
+    does `method="exhaustive"`, against the windings enumerated and fitted here."""
     times, keys = walk(6, 150, seed=0)
     turns, curve = qs.search_turns(times, keys)
     j = float(qs.energy(curve))
@@ -202,16 +203,34 @@ def test_search_turns_from_both_starts_reaches_the_least_j_of_every_winding():
     energies = np.concatenate(energies)[: len(windings)]
     assert j <= energies.min() * (1 + 1e-12), (j, energies.min())
     np.testing.assert_array_equal(turns, windings[np.argmin(energies)])
+    # the exhaustive search fits the same windings (in its own batches): the same least J
+    found, best = qs.search_turns(times, keys, method="exhaustive")
+    np.testing.assert_array_equal(found, windings[np.argmin(energies)])
+    assert best.result == optx.RESULTS.successful
+    np.testing.assert_allclose(float(qs.energy(best)), energies.min(), rtol=1e-10)
+    # ... with its own count of windings: at most `max_windings` of them
+    with pytest.raises(ValueError, match=r"would fit 243 windings \(3 ways on each of 5"):
+        qs.search_turns(times, keys, method="exhaustive", max_windings=242)
 
 
 def test_search_turns_keeps_the_shorter_way_where_it_is_least():
-    """A walk on which no single interval turned lowers J (60 degrees, seed 1): the
-    default fit, as with `max_rounds=0` anywhere."""
+    """A walk on which no single interval turned lowers J (60 degrees, seed 1), and two
+    keys, where J is zero every way round: the default fit, as with `max_rounds=0`
+    anywhere."""
     times, keys = walk(6, 60, seed=1)
     turns, curve = qs.search_turns(times, keys)
     np.testing.assert_array_equal(turns, np.zeros(5))
     plain = qs.fit_minimal_acceleration(times, keys)
     np.testing.assert_array_equal(curve.coefficients, plain.coefficients)
+    # two keys: J is zero (to rounding, 1.8e-28 and 8.6e-29 measured) every way round,
+    # and a change must lower it by more than its rounding: the shorter way stays
+    times, keys = walk(2, 150, seed=0)
+    for kwargs in ({}, {"method": "exhaustive", "ways": (-1,)}):
+        turns, curve = qs.search_turns(times, keys, **kwargs)
+        np.testing.assert_array_equal(turns, np.zeros(1))
+        np.testing.assert_array_equal(
+            curve.coefficients, qs.fit_minimal_acceleration(times, keys).coefficients
+        )
     turns, curve = qs.search_turns(TIMES, KEYS, max_rounds=0)
     np.testing.assert_array_equal(turns, np.zeros(5))
     np.testing.assert_array_equal(
