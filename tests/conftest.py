@@ -146,7 +146,9 @@ def pytest_collection_modifyitems(config, items):
 # runs half the suite came there: three runs crashed, in compiling or loading a
 # program of test_integrate.py, once the exhaustive search's tests were added. So a
 # worker past half the cap drops its compiled programs (`jax.clear_caches()`, which
-# took a process of 600 small programs from 2306 maps back to 530), between tests.
+# took a process of 600 small programs from 2306 maps back to 530), between tests. In
+# a clean-clone run with it, one worker dropped them at 13 and at 25 minutes (~32000
+# maps each time, ~69000 in all without the drops), the other once; the run passed.
 _MAPS = "/proc/self/maps"
 
 
