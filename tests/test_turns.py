@@ -22,6 +22,7 @@ import pytest
 import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines import _minimal as m
+from quatjax.splines import _turns as search_module
 from quatjax.splines._curve import unflip
 
 from .test_riemannian_cubic import _start, riemannian_cubic
@@ -238,7 +239,7 @@ def test_search_turns_keeps_the_shorter_way_where_it_is_least():
     )
 
 
-def test_bad_search():
+def test_bad_search(monkeypatch):
     with pytest.raises(ValueError, match=r"`ways` must be distinct turns from \{-2, -1\}"):
         qs.search_turns(TIMES, KEYS, ways=(1,))
     for ways in ((), (-1, -1), (0,)):
@@ -267,5 +268,19 @@ def test_bad_search():
             qs.search_turns(TIMES, KEYS, method="exhaustive", max_windings=bad)
     with pytest.raises(ValueError, match="runs eagerly"):
         jax.jit(lambda k: qs.search_turns(TIMES, k)[0])(KEYS)
+
+    # too many windings: raised before any fit, but where the fit refuses the keys (its
+    # error first)
+    def no_fit(*args, **kwargs):
+        raise AssertionError("a fit ran")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(search_module, "fit_minimal_acceleration", no_fit)
+        with pytest.raises(ValueError, match=r"would fit 243 windings \(3 ways on each of 5"):
+            qs.search_turns(TIMES, KEYS, method="exhaustive", max_windings=242)
+    nan_keys = np.array(KEYS)
+    nan_keys[2, 1] = np.nan
+    with pytest.raises(Exception, match=r"`keys` must be finite \(no NaN\)"):
+        qs.search_turns(TIMES, nan_keys, method="exhaustive", max_windings=1)
     with pytest.raises(ValueError, match="same length"):  # the fit's own checks
         qs.search_turns(TIMES[:3], KEYS)

@@ -48,7 +48,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from ._curve import energy
+from ._curve import check_times_keys, energy
 from ._minimal import TURNS, MinimalAcceleration, _turns_valid, fit_minimal_acceleration
 
 # windings per vmapped fit of `search_turns(method="exhaustive")`
@@ -114,7 +114,8 @@ def search_turns(
     - `method`: `"descent"` (the greedy descents) or `"exhaustive"` (every winding;
       `starts` and `max_rounds` serve the descent only).
     - `max_windings`: the most windings `method="exhaustive"` fits; more raise a
-      `ValueError` (the default, `3^8`, is every winding of 9 keys with both `ways`).
+      `ValueError` before any fit (the default, `3^8`, is every winding of 9 keys with
+      both `ways`).
     - `**fit_kwargs`: passed to every fit (`start_velocity`, `end_velocity`, `solver`,
       `max_steps`, `pieces`); the search fits with `throw=False` (bad input still
       raises) and keeps converged fits only (an unsolved default fit is no bound).
@@ -154,8 +155,26 @@ def search_turns(
         kwargs = {**fit_kwargs, **limit}
         return fit_minimal_acceleration(times, keys, turns=turns, throw=throw, **kwargs)
 
+    # the fit's own shape checks (its `ValueError`s), and its run-time checks' verdicts
+    verdicts = []
+    _, keys_in = check_times_keys(
+        times, keys, check=lambda x, bad, message: verdicts.append(bool(bad)) or x
+    )
+    dtype = keys_in.dtype
+    n = keys_in.shape[0]
+    # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
+    turnable = np.asarray(_turns_valid(keys_in, jnp.full((n - 1,), -1, dtype)))
+    values = (0, *ways)  # an interval's ways: the shorter one and `ways`
+    free = np.flatnonzero(turnable)
+    count = len(values) ** len(free)
+    # (before any fit; on keys or times the fit refuses, its error comes first)
+    if method == "exhaustive" and count > max_windings and not any(verdicts):
+        raise ValueError(
+            f"`method='exhaustive'` would fit {count} windings ({len(values)} ways on "
+            f"each of {len(free)} turnable intervals), more than `max_windings` = "
+            f"{max_windings}: raise it, or use `method='descent'`."
+        )
     curve = fit(None, throw=False)  # the shorter way: raises on bad input, as the fit does
-    dtype = curve.keys.dtype
     # Where J is at its rounding (two keys with natural ends, J = 0 every way round), a
     # change must lower it by more than that as well: ~eps sum_i (2 pi / h_i)^2 / h_i,
     # the rounding of the energy of rates up to 2 pi / h_i on each interval. (Without it
@@ -163,9 +182,6 @@ def search_turns(
     # 1.8e-28.) Far below `rtol` J wherever J is not near zero.
     h = np.diff(np.asarray(times, np.float64))  # (the keys' intervals, not pieces' knots)
     floor = 10.0 * np.finfo(dtype).eps * float(np.sum((2.0 * np.pi / h) ** 2 / h))
-    n = np.shape(times)[0]
-    # the fit's own rule for which intervals a turn may wind (a key step of `TURN_STEP`)
-    turnable = np.asarray(_turns_valid(jnp.asarray(keys, dtype), jnp.full((n - 1,), -1, dtype)))
 
     def trial_fits(t):
         limit = {"max_steps": trial_steps}
@@ -179,8 +195,6 @@ def search_turns(
 
     def lowers(j, best):  # by more than `rtol` and J's rounding (an unsolved best gives way)
         return j < best * (1.0 - rtol) - floor
-
-    values = (0, *ways)  # an interval's ways: the shorter one and `ways`
 
     def descend(turns, best):
         rounds = 0
@@ -204,14 +218,6 @@ def search_turns(
     zero = np.zeros((n - 1,), dtype)
     found = []
     if method == "exhaustive":
-        free = np.flatnonzero(turnable)
-        count = len(values) ** len(free)
-        if count > max_windings:
-            raise ValueError(
-                f"`method='exhaustive'` would fit {count} windings ({len(values)} ways on "
-                f"each of {len(free)} turnable intervals), more than `max_windings` = "
-                f"{max_windings}: raise it, or use `method='descent'`."
-            )
         windings = np.zeros((count, n - 1), dtype)
         if len(free):  # every combination, the shorter way (all zeros) first
             grid = np.meshgrid(*[np.asarray(values, dtype)] * len(free), indexing="ij")
