@@ -1025,6 +1025,8 @@ def _segment_hessian(
     rule=None,
     steps: bool = False,
     entries: bool = False,
+    ends: tuple | None = None,
+    data_only: bool = False,
 ) -> Array | tuple[Array, ...]:
     """The Hessian `(S, SEGMENT, SEGMENT)` of each segment's energy `E = |res|^2 / 2` in
     its `SEGMENT` unknowns (`z[:, :SEGMENT]`), with the energy's quadrature at `order` nodes; with
@@ -1071,10 +1073,9 @@ def _segment_hessian(
     s_count = z.shape[0]
     h = z[:, -1]
     hh = h[:, None]
-    rho, w, a = _ends(z)
-    rdot, rddot = _end_data(rho, w, a)
-    dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
-    data = _hermite_data(z, rdot, rddot)
+    if ends is None:
+        ends = _hessian_ends(z)
+    rho, w, a, rdot, rddot, dmat, dend, coef_c, data = ends
     scale, y = _node_values(z, basis, data)
     sw2 = hh * weights[None, :]  # s_g^2
     if entries:  # dE / d y_g and d2E / d y_g^2 per node, entry by entry
@@ -1126,6 +1127,27 @@ def _segment_hessian(
         # 1.32x the time of two bubbles' against 1.36x, within the noise; not kept.)
         hd = jnp.einsum("sgdlek,gdemn->smlnk", curv, products)
     hd = hd.reshape(s_count, SEGMENT, SEGMENT)
+    if data_only:
+        return hd, mu
+    hess = _hessian_to_unknowns(z, ends, hd, mu)
+    if dtheta is None:
+        return hess
+    return (hess, *tangent) if steps else (hess, tangent)
+
+
+def _hessian_ends(z: Array) -> tuple:
+    """What `_segment_hessian` needs of the segments' ends, whatever its nodes."""
+    rho, w, a = _ends(z)
+    rdot, rddot = _end_data(rho, w, a)
+    dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
+    return rho, w, a, rdot, rddot, dmat, dend, coef_c, _hermite_data(z, rdot, rddot)
+
+
+def _hessian_to_unknowns(z: Array, ends: tuple, hd: Array, mu: Array) -> Array:
+    """The Hessian in the unknowns from the one in the data `hd` and `mu = dE / d rho`
+    (linear in both, so sums over node groups may come here once)."""
+    h = z[:, -1]
+    rho, _, _, _, _, dmat, dend, coef_c, _ = ends
     # to the unknowns: T = diag(T_0, I, T_1), T_k = diag(h, h^2) d rho / d (omega, alpha)
     per = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None]
     t0, t1 = per * dend  # (S, 6, 6) each
@@ -1146,10 +1168,7 @@ def _segment_hessian(
     w_c = _velocity_curvature(rho, lam_c, coef_c)
     h_rho = -jnp.einsum("eslp,eslm,esmq->espq", dmat, w_c, dmat)
     right = slice(BLOCK, BLOCK + 3)
-    hess = hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, right, right].add(h_rho[1])
-    if dtheta is None:
-        return hess
-    return (hess, *tangent) if steps else (hess, tangent)
+    return hess.at[:, 0:3, 0:3].add(h_rho[0]).at[:, right, right].add(h_rho[1])
 
 
 def _step_gradient(rho, w, a, gd, mu) -> Array:
@@ -1502,16 +1521,31 @@ def _group_loop(z: Array, careful: Array) -> Array:
     `GROUP_ORDER`-node rule, or with `careful` at the energy's `QUAD_ORDER`-node one in
     two groups of `GROUP_ORDER` (`_hessian_rules`): a loop
     over groups 0, or 1 and 2, in one piece; from `ENTRY_ROWS` segments on with the node
-    curvatures entry by entry (`_segment_hessian(entries=True)`)."""
+    curvatures entry by entry (`_segment_hessian(entries=True)`). The loop sums each
+    group's Hessian in the data and its `dE / d rho`; the ends' data, before it, and the
+    congruence to the unknowns with the ends' curvature, after it, are computed once
+    (linear in the sums): the careful Hessian of 1007 segments in 35.1 against 38.8 ms
+    with whole Hessians summed (0.89x, median of 25 alternating rounds; the first one's
+    group alone the same 20.5 ms; equal to 1e-15, relative). Whole fits of the random
+    rotations' 1000 x 20 batch read 0.98x, within that run's noise (+-20%)."""
     tables = tuple(jnp.asarray(t, z.dtype) for t in _hessian_rules())
     entries = z.shape[0] >= ENTRY_ROWS
 
+    ends = _hessian_ends(z)
+
     def group(i, acc):
         rule = tuple(jax.lax.dynamic_index_in_dim(t, i, keepdims=False) for t in tables)
-        return acc + _segment_hessian(z, GROUP_ORDER, rule=rule, entries=entries)
+        hd, mu = _segment_hessian(
+            z, GROUP_ORDER, rule=rule, entries=entries, ends=ends, data_only=True
+        )
+        return acc[0] + hd, acc[1] + mu
 
-    zero = jnp.zeros((z.shape[0], SEGMENT, SEGMENT), z.dtype)
-    return jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
+    zero = (
+        jnp.zeros((z.shape[0], SEGMENT, SEGMENT), z.dtype),
+        jnp.zeros((2, z.shape[0], 6), z.dtype),
+    )
+    hd, mu = jax.lax.fori_loop(jnp.where(careful, 1, 0), jnp.where(careful, 3, 1), group, zero)
+    return _hessian_to_unknowns(z, ends, hd, mu)
 
 
 @jax.custom_batching.custom_vmap
