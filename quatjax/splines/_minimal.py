@@ -1052,6 +1052,10 @@ def _segment_hessian(
     key's, dense on the right's), which themselves had been 44-47 against 60 ms
     with a dense `M_g`.
 
+    `ends` are `_hessian_ends(z)` where the caller has them; with `data_only`, the
+    Hessian in the data and `mu` `(2, S, 6)` are returned before the congruence to the
+    unknowns (`_hessian_to_unknowns`), for sums over node groups (`_group_loop`).
+
     With `entries`, the node curvatures are summed entry by entry on the nodes as one
     flat axis (`_node_entries`) and stacked straight into the basis product's operand:
     faster from a few hundred segments on, slower to compile (`ENTRY_ROWS`, which
@@ -1075,7 +1079,7 @@ def _segment_hessian(
     hh = h[:, None]
     if ends is None:
         ends = _hessian_ends(z)
-    rho, w, a, rdot, rddot, dmat, dend, coef_c, data = ends
+    data = ends[-1]  # the segments' Hermite data
     scale, y = _node_values(z, basis, data)
     sw2 = hh * weights[None, :]  # s_g^2
     if entries:  # dE / d y_g and d2E / d y_g^2 per node, entry by entry
