@@ -82,7 +82,7 @@ import dataclasses
 import functools
 import os
 import threading
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -1025,7 +1025,7 @@ def _segment_hessian(
     rule=None,
     steps: bool = False,
     entries: bool = False,
-    ends: tuple | None = None,
+    ends: _HessianEnds | None = None,
     data_only: bool = False,
 ) -> Array | tuple[Array, ...]:
     """The Hessian `(S, SEGMENT, SEGMENT)` of each segment's energy `E = |res|^2 / 2` in
@@ -1079,7 +1079,7 @@ def _segment_hessian(
     hh = h[:, None]
     if ends is None:
         ends = _hessian_ends(z)
-    data = ends[-1]  # the segments' Hermite data
+    data = ends.data
     scale, y = _node_values(z, basis, data)
     sw2 = hh * weights[None, :]  # s_g^2
     if entries:  # dE / d y_g and d2E / d y_g^2 per node, entry by entry
@@ -1139,19 +1139,29 @@ def _segment_hessian(
     return (hess, *tangent) if steps else (hess, tangent)
 
 
-def _hessian_ends(z: Array) -> tuple:
-    """What `_segment_hessian` needs of the segments' ends, whatever its nodes."""
+class _HessianEnds(NamedTuple):
+    """What `_segment_hessian` needs of the segments' ends, whatever its nodes: `rho`
+    and `_end_jacobian`'s `(dmat, dend, coef_c)`, `(2, S, ...)` for both ends, and the
+    segments' Hermite data."""
+
+    rho: Array
+    dmat: Array
+    dend: Array
+    coef_c: Array
+    data: Array
+
+
+def _hessian_ends(z: Array) -> _HessianEnds:
     rho, w, a = _ends(z)
     rdot, rddot = _end_data(rho, w, a)
-    dmat, dend, coef_c = _end_jacobian(rho, rdot)  # (2, S, ...) for both ends
-    return rho, w, a, rdot, rddot, dmat, dend, coef_c, _hermite_data(z, rdot, rddot)
+    return _HessianEnds(rho, *_end_jacobian(rho, rdot), _hermite_data(z, rdot, rddot))
 
 
-def _hessian_to_unknowns(z: Array, ends: tuple, hd: Array, mu: Array) -> Array:
+def _hessian_to_unknowns(z: Array, ends: _HessianEnds, hd: Array, mu: Array) -> Array:
     """The Hessian in the unknowns from the one in the data `hd` and `mu = dE / d rho`
     (linear in both, so sums over node groups may come here once)."""
     h = z[:, -1]
-    rho, _, _, _, _, dmat, dend, coef_c, _ = ends
+    rho, dmat, dend, coef_c = ends.rho, ends.dmat, ends.dend, ends.coef_c
     # to the unknowns: T = diag(T_0, I, T_1), T_k = diag(h, h^2) d rho / d (omega, alpha)
     per = jnp.repeat(jnp.stack([h, h * h], -1), 3, -1)[:, :, None]
     t0, t1 = per * dend  # (S, 6, 6) each
