@@ -73,3 +73,29 @@ def check_grads_3ways(f, x, atol=1e-7, fd_atol=1e-6, h=1e-6):
     fd = central_jacobian(f, x, h)
     np.testing.assert_allclose(jf, fd, atol=fd_atol, rtol=0)
     return jf
+
+
+def assert_batch_is_its_members(curves, t, samples):
+    """A batch of curves (`jax.vmap` of a constructor) evaluated whole equals its members
+    (`samples`: each member's orientations at `t`, evaluated on its own), and its
+    velocity, acceleration, `energy` (and the Euler-Lagrange residual where the curve
+    has one) equal its members mapped by `jax.vmap`, to rounding; the samples also under
+    `jit` and with the batch's axes reshaped to two."""
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-12)
+    close(curves(t), samples)
+    close(jax.jit(lambda c: c(t))(curves), samples)
+    two = jax.tree_util.tree_map(
+        lambda a: a.reshape(1, *a.shape) if isinstance(a, jax.Array | np.ndarray) else a, curves
+    )
+    close(two(t)[0], samples)
+    methods = [
+        qs.energy,
+        lambda c: c.angular_velocity(t),
+        lambda c: c.angular_acceleration(t, "body"),
+    ]
+    if hasattr(curves, "euler_lagrange_residual"):
+        methods.append(lambda c: c.euler_lagrange_residual(t))
+    for m in methods:
+        got = m(curves)
+        assert got.shape[:1] == samples.shape[:1]
+        close(got, jax.vmap(m)(curves))

@@ -18,7 +18,7 @@ import quatjax as qj
 from quatjax import splines as qs
 from quatjax.splines._minimal import DEGREE
 
-from .helpers import jit_with_options
+from .helpers import assert_batch_is_its_members, jit_with_options
 from .test_splines import walk
 
 
@@ -94,6 +94,8 @@ def test_vmap_and_filter_jit():
         )
     c = eqx.filter_jit(qs.fit_minimal_acceleration)(times[0], keys[0])
     np.testing.assert_allclose(c(t), out[0], atol=1e-10)
+    # the batch of curves itself (the same compiled fit), evaluated member by member
+    assert_batch_is_its_members(jax.vmap(qs.fit_minimal_acceleration)(times, keys), t, out)
     # the eager vmap's checks are raised after its program: if any member's input is bad
     bad = times.copy()
     bad[2, 3] = bad[2, 2]

@@ -10,7 +10,7 @@ import quaternion as npq
 import quatjax as qj
 from quatjax import splines as qs
 
-from .helpers import assert_rot_close
+from .helpers import assert_batch_is_its_members, assert_rot_close
 
 CURVES = {
     "slerp": qs.piecewise_slerp,
@@ -196,6 +196,13 @@ def test_vmap_over_curves_and_grads(name):
     out = jax.vmap(lambda tt, kk: f(tt, kk)(t))(times, keys)
     for i in range(5):
         np.testing.assert_allclose(out[i], f(times[i], keys[i])(t), atol=1e-13)
+    # the batch of curves itself, evaluated member by member (its rates and energy for
+    # one type: the others share `AbstractCurve`'s methods)
+    curves = jax.vmap(f)(times, keys)
+    if name == "slerp":
+        assert_batch_is_its_members(curves, t, out)
+    else:
+        np.testing.assert_allclose(curves(t), out, rtol=0, atol=1e-13)
 
     def sample(k, tm):
         return jnp.sum(f(tm, k)(jnp.asarray([1.3, 2.1])) * jnp.asarray([0.3, -0.2, 0.5, 0.1]))

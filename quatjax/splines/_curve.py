@@ -35,6 +35,12 @@ class AbstractCurve(eqx.Module):
 
     **Fields:** `times` `(n,)`; `keys` `(n, 4)`: the key (or control) rotations,
     normalised and made sign-continuous (`keys[i] . keys[i+1] >= 0`).
+
+    **A batch of curves**, as `jax.vmap` of a constructor returns it (every array field
+    with the batch's leading axes: `times` `(*batch, n)`), is evaluated member by member
+    at the same `t`: `c(t)` -> `batch + t.shape + (4,)`, the velocity and acceleration
+    `batch + t.shape + (3,)`, `energy(c)` -> `batch`. (Inside your own `jax.vmap` over
+    the curves each member is one curve, with its own `t` if you map that too.)
     """
 
     times: eqx.AbstractVar[Float[Array, " n"]]
@@ -78,6 +84,14 @@ class AbstractCurve(eqx.Module):
         i, u = self._locate(t)
         return self._segment(i, u)
 
+    def _acceleration(self, t: Array, frame: str) -> Array:
+        q, dq, ddq = self._derivatives(t)
+        if frame == "world":
+            a = _mul(ddq, _conj(q)) + _mul(dq, _conj(dq))
+        else:
+            a = _mul(_conj(dq), dq) + _mul(_conj(q), ddq)
+        return 2.0 * a[..., 1:]
+
     def _derivatives(self, t: ArrayLike):
         t = jnp.asarray(t, dtype=self.times.dtype)
         ones = jnp.ones_like(t)
@@ -96,24 +110,36 @@ class AbstractCurve(eqx.Module):
     def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         """Angular acceleration (rad/s^2) at `t` -> `t.shape + (3,)`, world or body frame."""
         _check_frame(frame)
-        q, dq, ddq = self._derivatives(t)
-        if frame == "world":
-            a = _mul(ddq, _conj(q)) + _mul(dq, _conj(dq))
-        else:
-            a = _mul(_conj(dq), dq) + _mul(_conj(q), ddq)
-        return 2.0 * a[..., 1:]
+        t = jnp.asarray(t, dtype=self.times.dtype)
+        return each_member(self, lambda c: c._acceleration(t, frame))
+
+
+def each_member(curve: AbstractCurve, fn):
+    """`fn(curve)`; for a batch of curves (`times` `(*batch, n)`: `jax.vmap` of a
+    constructor), `fn` of each member, stacked along the batch's leading axes (every
+    array field mapped along its leading axis, one `equinox.filter_vmap` per batch axis).
+
+    Without it a batch's `times` reached the segment search whole, which failed deep
+    inside with "mul got incompatible shapes for broadcasting: (6,), (8,)".
+    """
+    for _ in range(jnp.ndim(curve.times) - 1):
+        fn = eqx.filter_vmap(fn)
+    return fn(curve)
 
 
 @eqx.filter_jit
 def _orientation(curve: AbstractCurve, t: Array) -> Array:
-    return curve._evaluate(t)
+    return each_member(curve, lambda c: c._evaluate(t))
 
 
 @eqx.filter_jit
 def _velocity(curve: AbstractCurve, t: Array, frame: str) -> Array:
-    q, dq = jax.jvp(curve._evaluate, (t,), (jnp.ones_like(t),))
-    w = _mul(dq, _conj(q)) if frame == "world" else _mul(_conj(q), dq)
-    return 2.0 * w[..., 1:]
+    def one(c):
+        q, dq = jax.jvp(c._evaluate, (t,), (jnp.ones_like(t),))
+        w = _mul(dq, _conj(q)) if frame == "world" else _mul(_conj(q), dq)
+        return 2.0 * w[..., 1:]
+
+    return each_member(curve, one)
 
 
 _CELLS_PER_SEGMENT = 4
@@ -323,9 +349,11 @@ def energy(curve: AbstractCurve, order: int = 16) -> Float[Array, ""]:
     polynomial integrands of degree `2 order - 1`). Body and world
     accelerations have equal norms. Impulses at the keys (piecewise slerp's
     velocity jumps) are not counted: within each segment slerp has `J = 0`.
-    Barr et al.'s S^3 "tangential acceleration" energy is `J / 4`.
+    Barr et al.'s S^3 "tangential acceleration" energy is `J / 4`. For a batch of
+    curves (`AbstractCurve`), `J` of each member: shape `batch`.
     """
-    return curve._energy(_base.check_count(order, "order", 1))
+    order = _base.check_count(order, "order", 1)
+    return each_member(curve, lambda c: c._energy(order))
 
 
 @compiled

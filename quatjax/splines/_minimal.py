@@ -121,6 +121,7 @@ from ._curve import (
     _check_frame,
     _entry,
     check_times_keys,
+    each_member,
     gauss_legendre,
     in_member,
     input_checks,
@@ -1796,11 +1797,13 @@ class MinimalAcceleration(AbstractCurve):
     # choice: Catmull-Rom's energy 18 s against 0.4 s eager.)
     def angular_velocity(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         _check_frame(frame)
-        return _rate(self, jnp.asarray(t, self.times.dtype), frame, 1)
+        t = jnp.asarray(t, self.times.dtype)
+        return each_member(self, lambda c: _rate(c, t, frame, 1))
 
     def angular_acceleration(self, t: ArrayLike, frame: str = "world") -> Float[Array, "... 3"]:
         _check_frame(frame)
-        return _rate(self, jnp.asarray(t, self.times.dtype), frame, 2)
+        t = jnp.asarray(t, self.times.dtype)
+        return each_member(self, lambda c: _rate(c, t, frame, 2))
 
     def _energy(self, order: int) -> Array:
         return _segment_energy(self, order)
@@ -1813,7 +1816,8 @@ class MinimalAcceleration(AbstractCurve):
         `max |omega'| / h^2`, measures how far the polynomial representation is
         from the true Riemannian cubic.
         """
-        return _euler_lagrange(self, jnp.asarray(t, self.times.dtype))
+        t = jnp.asarray(t, self.times.dtype)
+        return each_member(self, lambda c: _euler_lagrange(c, t))
 
 
 @eqx.filter_jit
