@@ -17,7 +17,17 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
 from ._algebra import _conj, _mul, _norm2, _pair, _split
-from ._base import Quaternion, Scalar, Vector, check_last, compiled, safe_sqrt, series_threshold
+from ._base import (
+    Quaternion,
+    Scalar,
+    Vector,
+    as_float,
+    broadcast_batch,
+    check_last,
+    compiled,
+    safe_sqrt,
+    series_threshold,
+)
 from ._elementary import atan2_nonneg, sincos
 
 
@@ -119,7 +129,8 @@ def power(q: ArrayLike, t: ArrayLike) -> Quaternion:
     angle (principal branch: the angle of `q` taken in `[0, 2 pi)` on S^3).
     """
     q = check_last(q, 4, "q")
-    t = jnp.asarray(t, dtype=q.dtype)
+    t = as_float(t, "t").astype(q.dtype)  # (the exponent follows the quaternion's dtype)
+    broadcast_batch(q=q.shape[:-1], t=t.shape)
     return exp(t[..., None] * log(q))
 
 

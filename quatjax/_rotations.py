@@ -78,7 +78,8 @@ def from_two_vectors(u: ArrayLike, v: ArrayLike) -> Quaternion:
 
     `q = normalize(|u||v| + u.v, u x v)` (the half-way quaternion). For
     opposite vectors the axis is any perpendicular one: we use `u x e`, with `e`
-    the coordinate axis least aligned with `u`.
+    the coordinate axis least aligned with `u`. A zero `u` or `v` has no direction:
+    NaN there (SciPy's `align_vectors` of one pair raises on it), in that entry only.
     """
     u = check_last(u, 3, "u")
     v = check_last(v, 3, "v")
@@ -98,7 +99,9 @@ def from_two_vectors(u: ArrayLike, v: ArrayLike) -> Quaternion:
     perp = cross(u, e)
     q_opp = jnp.concatenate([jnp.zeros_like(w)[..., None], perp], axis=-1)
     q = jnp.where(opposite[..., None], q_opp, q)
-    return q * jax.lax.rsqrt(_norm2(q))[..., None]
+    q = q * jax.lax.rsqrt(_norm2(q))[..., None]
+    # (a zero `v` had given a half turn about `u x e`, a zero `u` NaN by 0 / 0)
+    return jnp.where(((nu == 0) | (nv == 0))[..., None], jnp.nan, q)
 
 
 @jax.custom_jvp
@@ -216,7 +219,8 @@ def align_vectors(
 
     Negative `weights` raise `ValueError` where they can be read (not traced), as in
     SciPy. Traced weights that are negative, or all zero (where SciPy returns an
-    arbitrary rotation), give NaN.
+    arbitrary rotation), give NaN; so do vectors that determine no rotation at all
+    (`B = 0`: every pair has a zero vector or a zero weight).
     """
     a = check_last(a, 3, "a")
     b = check_last(b, 3, "b")
@@ -241,6 +245,8 @@ def align_vectors(
         q = jnp.where(bad[..., None], jnp.nan, q)
     else:
         bmat = jnp.einsum("...n,...ni,...nj->...ij", w, a, b)
+        # (`B = 0` had given the top eigenvector of `K = 0`: an arbitrary rotation)
+        bad = bad | jnp.all(bmat == 0, axis=(-2, -1))
         q = _weighted_top_eigvec(davenport(bmat), jnp.broadcast_to(bad, bmat.shape[:-2]))
     rb = jnp.einsum("...ij,...nj->...ni", to_matrix(q), b)
     resid = jnp.sum(w * jnp.sum((a - rb) ** 2, axis=-1), axis=-1)

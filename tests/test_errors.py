@@ -36,6 +36,11 @@ import quatjax as qj
             r"`q` batch shape \(2,\), `v` batch shape \(3,\)",
         ),
         (lambda: qj.slerp(np.ones((2, 4)), np.ones((2, 4)), np.ones(3)), r"`t` batch shape \(3,\)"),
+        (
+            lambda: qj.power(np.ones((6, 4)), np.ones(3)),
+            r"do not broadcast: `q` batch shape \(6,\), `t` batch shape \(3,\)",
+        ),
+        (lambda: qj.power(np.ones(4), 1 + 2j), r"`t` must be real, got dtype complex"),
         (lambda: qj.to_euler(np.ones(4), "xyw"), r"`seq` must be three axes"),
         (lambda: qj.to_euler(np.ones(4), "xYz"), r"not mixed, got 'xYz'"),
         (
@@ -107,3 +112,35 @@ def test_weights_that_determine_no_rotation_give_nan_where_traced():
     assert np.all(np.isnan(rot)) and np.isnan(rssd)
     good, _ = jax.jit(qj.align_vectors)(a, b, jnp.ones(4))
     assert np.all(np.isfinite(good))
+
+
+def test_vectors_that_determine_no_rotation_give_nan():
+    """A zero vector has no direction: `from_two_vectors` gives NaN in that entry only
+    (either argument; a zero `v` had given a half turn), and `align_vectors` where no
+    pair determines anything (`B = 0`); the derivatives of the other entries stay
+    finite and equal those computed without the bad entries."""
+    rng = np.random.default_rng(1)
+    u, v = jnp.asarray(rng.normal(size=(2, 4, 3)))
+    u, v = u.at[1].set(0.0), v.at[2].set(0.0)
+    keep = jnp.asarray([0, 3])
+    q = qj.from_two_vectors(u, v)
+    assert np.all(np.isnan(q[1:3])) and np.all(np.isfinite(q[keep]))
+    np.testing.assert_allclose(q[keep], qj.from_two_vectors(u[keep], v[keep]), rtol=0)
+
+    def total(u):
+        return jnp.nansum(qj.from_two_vectors(u, v) * jnp.asarray([0.3, -0.2, 0.5, 0.1]))
+
+    grad = jax.grad(total)(u)
+    np.testing.assert_allclose(
+        grad[keep],
+        jax.grad(lambda x: total(u.at[keep].set(x)))(u[keep]),
+        rtol=1e-12,
+    )
+    for n in (1, 3):  # one pair (the minimal rotation), and several
+        a, b = jnp.asarray(rng.normal(size=(2, n, 3)))
+        for zero_a, zero_b in ((a * 0, b), (a, b * 0)):
+            rot, rssd = qj.align_vectors(zero_a, zero_b)
+            assert np.all(np.isnan(rot)) and np.isnan(rssd), (n, rot)
+    a, b = jnp.asarray(rng.normal(size=(2, 3, 3)))
+    rot, _ = qj.align_vectors(a.at[0].set(0.0), b)  # one zero pair: the others determine it
+    np.testing.assert_allclose(rot, qj.align_vectors(a[1:], b[1:])[0], rtol=1e-12, atol=1e-12)
