@@ -31,6 +31,7 @@ from ._base import (
     broadcast_batch,
     check_last,
     compiled,
+    float_dtype,
     safe_sqrt,
     same_dtype,
 )
@@ -153,5 +154,5 @@ def identity(shape: tuple[int, ...] = (), dtype=jnp.float32) -> Quaternion:
     """The identity rotation `[1, 0, 0, 0]`, broadcast to `shape + (4,)`."""
     if isinstance(shape, int):
         shape = (shape,)
-    one = jnp.asarray([1, 0, 0, 0], dtype=dtype)
+    one = jnp.asarray([1, 0, 0, 0], dtype=float_dtype(dtype))
     return jnp.broadcast_to(one, tuple(shape) + (4,))

@@ -126,6 +126,18 @@ def as_float(x: ArrayLike, name: str) -> Array:
     return x
 
 
+def float_dtype(dtype, name: str = "dtype"):
+    """`dtype` as a NumPy dtype, checked to be a real floating one (quaternions are float
+    arrays), else a `ValueError` naming it."""
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise ValueError(f"`{name}` must be a floating dtype, got {dtype!r}.") from None
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"`{name}` must be a floating dtype (as float32), got {dt}.")
+    return dt
+
+
 def check_last(x: ArrayLike, size: int, name: str) -> Array:
     """Check that `x` has trailing dimension `size` (a trace-time `ValueError`)."""
     x = as_float(x, name)

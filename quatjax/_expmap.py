@@ -196,15 +196,19 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     """Rotation by `angle` (radians) about `axis` (normalised here; must be non-zero).
 
     `q = (cos(angle/2), sin(angle/2) axis/|axis|)`; `angle` broadcasts against
-    the batch shape of `axis`.
+    the batch shape of `axis`. A zero `axis` has no direction: NaN there (all four
+    entries; `w` had been `cos(angle/2)` beside NaNs).
     """
     axis = check_last(axis, 3, "axis")
-    angle = jnp.asarray(angle, dtype=axis.dtype)
-    n = axis / safe_sqrt(_norm2(axis))[..., None]
-    half = 0.5 * angle
-    sin, cos = sincos(half)
-    cos, sin = jnp.broadcast_arrays(cos, sin)
-    return jnp.concatenate([cos[..., None], sin[..., None] * n], axis=-1)
+    angle = as_float(angle, "angle").astype(axis.dtype)  # (follows the axis' dtype)
+    batch = broadcast_batch(axis=axis.shape[:-1], angle=angle.shape)
+    n2 = _norm2(axis)
+    n = axis / safe_sqrt(jnp.where(n2 == 0, 1.0, n2))[..., None]
+    sin, cos = sincos(0.5 * angle)
+    # (to the common batch: a batch of axes with one angle had failed to concatenate)
+    cos, sin = (jnp.broadcast_to(x, batch) for x in (cos, sin))
+    q = jnp.concatenate([cos[..., None], sin[..., None] * n], axis=-1)
+    return jnp.where((n2 == 0)[..., None], jnp.nan, q)
 
 
 @compiled()

@@ -17,6 +17,7 @@ from ._base import (
     check_last,
     compiled,
     cross,
+    float_dtype,
     same_dtype,
 )
 from ._conversions import davenport, eigvec_tangent, to_matrix
@@ -68,7 +69,7 @@ def random(key, shape: tuple[int, ...] = (), dtype=jnp.float32) -> Quaternion:
     """
     if isinstance(shape, int):
         shape = (shape,)
-    g = jax.random.normal(key, tuple(shape) + (4,), dtype=dtype)
+    g = jax.random.normal(key, tuple(shape) + (4,), dtype=float_dtype(dtype))
     return g * jax.lax.rsqrt(_norm2(g))[..., None]
 
 

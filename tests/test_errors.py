@@ -41,6 +41,16 @@ import quatjax as qj
             r"do not broadcast: `q` batch shape \(6,\), `t` batch shape \(3,\)",
         ),
         (lambda: qj.power(np.ones(4), 1 + 2j), r"`t` must be real, got dtype complex"),
+        (
+            lambda: qj.from_axis_angle(np.ones((3, 3)), np.ones(2)),
+            r"do not broadcast: `axis` batch shape \(3,\), `angle` batch shape \(2,\)",
+        ),
+        (lambda: qj.identity(dtype=jnp.int32), r"`dtype` must be a floating dtype .*got int32"),
+        (
+            lambda: qj.random(jax.random.key(0), (2,), dtype=bool),
+            r"`dtype` must be a floating dtype .*got bool",
+        ),
+        (lambda: qj.random(jax.random.key(0), dtype="nope"), r"floating dtype, got 'nope'"),
         (lambda: qj.to_euler(np.ones(4), "xyw"), r"`seq` must be three axes"),
         (lambda: qj.to_euler(np.ones(4), "xYz"), r"not mixed, got 'xYz'"),
         (
@@ -116,9 +126,10 @@ def test_weights_that_determine_no_rotation_give_nan_where_traced():
 
 def test_vectors_that_determine_no_rotation_give_nan():
     """A zero vector has no direction: `from_two_vectors` gives NaN in that entry only
-    (either argument; a zero `v` had given a half turn), and `align_vectors` where no
-    pair determines anything (`B = 0`); the derivatives of the other entries stay
-    finite and equal those computed without the bad entries."""
+    (either argument; a zero `v` had given a half turn), `from_axis_angle` for a zero
+    axis, and `align_vectors` where no pair determines anything (`B = 0`); the
+    derivatives of the other entries stay finite and equal those computed without the
+    bad entries."""
     rng = np.random.default_rng(1)
     u, v = jnp.asarray(rng.normal(size=(2, 4, 3)))
     u, v = u.at[1].set(0.0), v.at[2].set(0.0)
@@ -136,6 +147,9 @@ def test_vectors_that_determine_no_rotation_give_nan():
         jax.grad(lambda x: total(u.at[keep].set(x)))(u[keep]),
         rtol=1e-12,
     )
+    zero_axis = qj.from_axis_angle(jnp.asarray([[0.0, 0.0, 2.0], [0.0, 0.0, 0.0]]), 1.0)
+    assert np.all(np.isnan(zero_axis[1])), zero_axis  # (w had been cos(1/2))
+    np.testing.assert_allclose(zero_axis[0], [np.cos(0.5), 0.0, 0.0, np.sin(0.5)], rtol=1e-15)
     for n in (1, 3):  # one pair (the minimal rotation), and several
         a, b = jnp.asarray(rng.normal(size=(2, n, 3)))
         for zero_a, zero_b in ((a * 0, b), (a, b * 0)):

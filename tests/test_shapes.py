@@ -60,6 +60,15 @@ def test_binary_broadcasting(dtype):
     assert qj.slerp(p, q, t).shape == (3, 1, 2, 5, 4)
     assert qj.distance(p, q).shape == (3, 1, 2, 5)
     assert qj.power(q, t).shape == (5, 4)
+    # one angle for a batch of axes (which had failed to concatenate), and the reverse
+    axes = jnp.asarray(random_vectors(rng, (4,)), dtype)
+    for axis, angle in ((axes, 0.7), (axes[0], t[:, None] + jnp.zeros(4, dtype))):
+        out = qj.from_axis_angle(axis, angle)
+        assert out.shape == (*np.broadcast_shapes(axis.shape[:-1], np.shape(angle)), 4)
+        assert out.dtype == dtype
+        unit = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
+        expected = qj.from_rotvec(unit * jnp.asarray(angle, dtype)[..., None])
+        np.testing.assert_allclose(out, expected, atol=1e-6)
     for out in [qj.multiply(p, q), qj.rotate(p, v), qj.slerp(p, q, t), qj.nlerp(p, q, t)]:
         assert out.dtype == dtype
     # broadcast result equals the explicit loop
