@@ -128,7 +128,9 @@ def as_float(x: ArrayLike, name: str) -> Array:
 
 def float_dtype(dtype, name: str = "dtype"):
     """`dtype` as a NumPy dtype, checked to be a real floating one (quaternions are float
-    arrays), else a `ValueError` naming it."""
+    arrays), else a `ValueError` naming it; `None` is JAX's default float."""
+    if dtype is None:
+        return np.dtype(jnp.result_type(float))
     try:
         dt = np.dtype(dtype)
     except TypeError:

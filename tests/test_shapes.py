@@ -103,6 +103,9 @@ def test_identity_and_random_shapes():
     assert qj.identity((2, 3), jnp.float64).shape == (2, 3, 4)
     np.testing.assert_array_equal(qj.identity((2,)), [[1, 0, 0, 0]] * 2)
     assert qj.random(jax.random.key(0), (3, 2), jnp.float64).shape == (3, 2, 4)
+    # `dtype=None`: JAX's default float (float64 in the tests), not the list's integers
+    assert qj.identity(dtype=None).dtype == qj.random(jax.random.key(0), dtype=None).dtype
+    assert qj.identity(dtype=None).dtype == jnp.float64
 
 
 def test_integer_input_is_promoted_to_float():
