@@ -29,6 +29,7 @@ jax.config.update("jax_enable_x64", True)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import optimistix as optx  # noqa: E402
 import scipy  # noqa: E402
 from scipy.spatial.transform import Rotation, RotationSpline  # noqa: E402
 
@@ -281,17 +282,26 @@ def bench_batch(batch: int, n: int):
     fns["eager"] = lambda: jax.block_until_ready(eager(tj, kj))
     out.update(batch_rounds(fns, BATCH_ROUNDS))
     # the same on uniformly random rotations (large steps), in rounds of their own: the
-    # one jitted vmap (the walks' program: the same shapes) and the eager call against
-    # SciPy's loop on those keys
+    # one jitted vmap (the walks' program: the same shapes), in float64 and float32, and
+    # the eager call against SciPy's loop on those keys
     rt, rk = random_batch_data(batch, n)
     rtj, rkj = jnp.asarray(rt), jnp.asarray(rk)
-    compiled = programs["vmap"]
+    r32 = (rtj.astype(jnp.float32), rkj.astype(jnp.float32))
+    compiled, compiled32 = programs["vmap"], programs["vmap_float32"]
     jax.block_until_ready(eager(rtj, rkj))  # its first call on these values
     large = {
         "scipy": lambda: scipy_loop(rt, rk),
         "vmap": lambda: jax.block_until_ready(compiled(rtj, rkj)),
+        "vmap_float32": lambda: jax.block_until_ready(compiled32(*r32)),
         "eager": lambda: jax.block_until_ready(eager(rtj, rkj)),
     }
+    # how far float32's J is from float64's there, relative, and how many converged
+    fit = jax.vmap(functools.partial(qs.fit_minimal_acceleration, throw=False))
+    fits = {dt: fit(*a) for dt, a in ((64, (rtj, rkj)), (32, r32))}
+    j64, j32 = (np.asarray(qs.energy(fits[dt]), np.float64) for dt in (64, 32))
+    out["random_float32_j_rel_max"] = float(np.max(np.abs(j32 - j64) / j64))
+    solved = fits[32].result == optx.RESULTS.successful
+    out["random_float32_solved"] = int(np.sum(np.asarray(solved)))
     for name, (t, k) in (("walk", (tj, kj)), ("random", (rtj, rkj))):
         stats = jax.vmap(qs.fit_minimal_acceleration)(t, k).stats
         out[f"{name}_steps_median"] = float(np.median(np.asarray(stats["num_steps"])))
@@ -320,6 +330,7 @@ sys.path.insert(0, {here!r})
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from splines import BATCH_ROUNDS, batch_data, batch_rounds, qs, scipy_loop
 times, keys = batch_data({batch}, {n})
@@ -686,6 +697,14 @@ def markdown(results) -> str:
             f"({b['random_vmap_speedup']:.2f}x), the eager call {b['random_eager_s']:.2f} s "
             f"({b['random_eager_speedup']:.2f}x)"
             if "random_vmap_s" in b
+            else ""
+        )
+        + (
+            f", the one vmapped fit in float32 {b['random_vmap_float32_s']:.2f} s "
+            f"({b['random_vmap_float32_speedup']:.2f}x; {b['random_float32_solved']} of "
+            f"{b['batch']} solved, J within {b['random_float32_j_rel_max']:.1e} of float64's, "
+            "relative)"
+            if "random_vmap_float32_s" in b
             else ""
         )
         + ".\n"
