@@ -295,17 +295,21 @@ def bench_batch(batch: int, n: int):
         "vmap_float32": lambda: jax.block_until_ready(compiled32(*r32)),
         "eager": lambda: jax.block_until_ready(eager(rtj, rkj)),
     }
-    # how far float32's J is from float64's there, relative, and how many converged
-    fit = jax.vmap(functools.partial(qs.fit_minimal_acceleration, throw=False))
-    fits = {dt: fit(*a) for dt, a in ((64, (rtj, rkj)), (32, r32))}
-    j64, j32 = (np.asarray(qs.energy(fits[dt]), np.float64) for dt in (64, 32))
+    # the solver's steps on both batches; and on the random rotations how far float32's J
+    # is from float64's, relative, and how many of its fits converged (its own fits:
+    # `throw=False`)
+    fits = {
+        name: jax.vmap(qs.fit_minimal_acceleration)(*a)
+        for name, a in (("walk", (tj, kj)), ("random", (rtj, rkj)))
+    }
+    for name, c in fits.items():
+        out[f"{name}_steps_median"] = float(np.median(np.asarray(c.stats["num_steps"])))
+        out[f"{name}_hessians_median"] = float(np.median(np.asarray(c.stats["num_hessians"])))
+    fit32 = jax.vmap(functools.partial(qs.fit_minimal_acceleration, throw=False))(*r32)
+    j64, j32 = (np.asarray(qs.energy(c), np.float64) for c in (fits["random"], fit32))
     out["random_float32_j_rel_max"] = float(np.max(np.abs(j32 - j64) / j64))
-    solved = fits[32].result == optx.RESULTS.successful
+    solved = fit32.result == optx.RESULTS.successful
     out["random_float32_solved"] = int(np.sum(np.asarray(solved)))
-    for name, (t, k) in (("walk", (tj, kj)), ("random", (rtj, rkj))):
-        stats = jax.vmap(qs.fit_minimal_acceleration)(t, k).stats
-        out[f"{name}_steps_median"] = float(np.median(np.asarray(stats["num_steps"])))
-        out[f"{name}_hessians_median"] = float(np.median(np.asarray(stats["num_hessians"])))
     out.update({f"random_{k}": v for k, v in batch_rounds(large, BATCH_ROUNDS).items()})
     if jax.default_backend() == "cpu":
         devices = max(d for d in range(1, cpu_cores() + 1) if batch % d == 0)

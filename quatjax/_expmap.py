@@ -203,7 +203,7 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Quaternion:
     angle = as_float(angle, "angle").astype(axis.dtype)  # (follows the axis' dtype)
     batch = broadcast_batch(axis=axis.shape[:-1], angle=angle.shape)
     n2 = _norm2(axis)
-    n = axis / safe_sqrt(jnp.where(n2 == 0, 1.0, n2))[..., None]
+    n = axis / jnp.sqrt(jnp.where(n2 == 0, 1.0, n2))[..., None]  # (a zero axis: NaN below)
     sin, cos = sincos(0.5 * angle)
     # (to the common batch: a batch of axes with one angle had failed to concatenate)
     cos, sin = (jnp.broadcast_to(x, batch) for x in (cos, sin))
