@@ -124,7 +124,8 @@ def _nearest(m: Array, q0: Array) -> Array:
     def body(state):
         i, q, _ = state
         q_new = step(q)
-        return i + 1, q_new, jnp.max(jnp.abs(q_new - q))
+        # `initial=0` keeps an empty batch `(0, 3, 3)` valid (a max over no entries).
+        return i + 1, q_new, jnp.max(jnp.abs(q_new - q), initial=0.0)
 
     init = (jnp.asarray(0), step(q0), jnp.asarray(jnp.inf, m.dtype))
     return jax.lax.while_loop(cond, body, init)[1]

@@ -96,7 +96,9 @@ def example_path(name: str = "example.csv") -> str:
 
 def _open_lines(path) -> list[str]:
     try:
-        with open(path, encoding="utf-8") as f:
+        # utf-8-sig: a byte-order mark (spreadsheets' "CSV UTF-8" writes one) is not
+        # part of the header; files without one read as plain UTF-8
+        with open(path, encoding="utf-8-sig") as f:
             return f.read().splitlines()
     except FileNotFoundError:
         raise KeyframeError(path, None, "no such file") from None

@@ -28,6 +28,12 @@ def test_csv_both_layouts_agree(tmp_path):
     np.testing.assert_allclose(k1.keys, q / np.linalg.norm(q, axis=-1, keepdims=True))
     np.testing.assert_allclose(k1.keys, k2.keys)
     np.testing.assert_allclose(k1.times, t)
+    # as a spreadsheet saves it: a byte-order mark and CRLF line ends
+    path = tmp_path / "c.csv"
+    path.write_bytes(b"\xef\xbb\xbf" + wxyz.replace("\n", "\r\n").encode())
+    k3 = io.read_csv(path)
+    np.testing.assert_array_equal(k3.keys, k1.keys)
+    np.testing.assert_array_equal(k3.times, k1.times)
 
 
 def test_bundled_example():

@@ -124,11 +124,14 @@ def test_matrix_euler_batch(shape):
     assert qj.mean(random_quats(rng, (4,) + shape)).shape == shape + (4,)
 
 
-def _public_op_calls(rng, dtype):
-    """One call of every public op that `_base.compiled` decorates: name -> (op, args)."""
-    p, q = (random_quats(rng, (5,), dtype) for _ in range(2))
-    u, v = (random_vectors(rng, (5,), dtype=dtype) for _ in range(2))
-    t = rng.uniform(size=5).astype(dtype)
+def _public_op_calls(rng, dtype, n=5):
+    """One call of every public op that `_base.compiled` decorates: name -> (op, args).
+
+    The arguments have batch shape `(n,)`.
+    """
+    p, q = (random_quats(rng, (n,), dtype) for _ in range(2))
+    u, v = (random_vectors(rng, (n,), dtype=dtype) for _ in range(2))
+    t = rng.uniform(size=n).astype(dtype)
     m = np.asarray(qj.to_matrix(p))
     return {
         "multiply": (qj.multiply, (p, q)),
@@ -165,6 +168,31 @@ def _public_op_calls(rng, dtype):
         "right_jacobian_inverse": (qj.right_jacobian_inverse, (u,)),
         "left_jacobian_inverse": (qj.left_jacobian_inverse, (u,)),
     }
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_empty_batches(dtype):
+    """Every public op maps an empty batch `(0,)` to an empty result of the same
+    batch shape and dtype, eagerly and under `jit` (as NumPy and SciPy do), but
+    `mean` and `align_vectors`, which reduce over that axis: for them an empty set
+    is a `ValueError` (`test_errors`), and an empty batch beside the reduced axis
+    is mapped like any other."""
+    calls = _public_op_calls(np.random.default_rng(4), dtype, n=0)
+    full = _public_op_calls(np.random.default_rng(4), dtype)
+    for name, (op, args) in calls.items():
+        if name in ("mean", "align_vectors"):
+            continue
+        expected = [(0,) + a.shape[1:] for a in jax.tree_util.tree_leaves(op(*full[name][1]))]
+        static = tuple(i for i, a in enumerate(args) if isinstance(a, (str, bool)))
+        for f in (op, jax.jit(op, static_argnums=static)):
+            leaves = jax.tree_util.tree_leaves(f(*args))
+            assert [a.shape for a in leaves] == expected, name
+            assert all(a.dtype == dtype for a in leaves), name
+    rng = np.random.default_rng(5)
+    assert qj.mean(random_quats(rng, (3, 0), dtype)).shape == (0, 4)
+    a, b = (random_vectors(rng, (0, 6), dtype=dtype) for _ in range(2))
+    q, rssd = qj.align_vectors(a, b)
+    assert (q.shape, rssd.shape) == ((0, 4), (0,))
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
