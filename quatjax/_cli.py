@@ -16,6 +16,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 
 import numpy as np
 
@@ -435,13 +436,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as one line of the command's own (`warnings.showwarning`), the
+    library's advice in the command's terms (`pieces=4`: `--pieces 4`)."""
+    text = str(message).replace("`pieces=4`", "`--pieces 4`")
+    text = text.replace("; `curve.chart_angles()` gives every interval's angle", "")
+    print(f"quatjax fit: warning: {text}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return _EXIT_BAD_INPUT
-    return fit_command(args)
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        if args.quiet:
+            warnings.simplefilter("ignore")
+        return fit_command(args)
 
 
 def entry() -> None:

@@ -192,6 +192,18 @@ def test_pieces(tmp_path, monkeypatch, capsys):
     np.testing.assert_allclose(np.diff(s[:, 0]), 0.1, atol=1e-9)
     ref = np.asarray(curve(s[:, 0]))
     np.testing.assert_allclose(np.abs(np.sum(s[:, 1:5] * ref, -1)), 1.0, atol=1e-9)
+    # in one chart per interval the curve spins around on the long one: the library's
+    # warning, as one line in the command's terms (none with --quiet)
+    for quiet in ([], ["--quiet"]):
+        args = ["fit", "k.csv", "--rate", "10", "--no-plot", "--no-cache", *quiet]
+        code, out, err = run_here(args, tmp_path, monkeypatch, capsys)
+        assert code == 0, err
+        if quiet:
+            assert not out and not err, (out, err)
+            continue
+        (line,) = err.splitlines()
+        assert line.startswith("quatjax fit: warning: The fitted curve turns 4 rad"), line
+        assert line.endswith("`--pieces 4` follows such curves."), line
 
 
 def test_search_turns(tmp_path, monkeypatch, capsys):

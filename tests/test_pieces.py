@@ -1,6 +1,7 @@
 """The fit in pieces (`pieces=m`): free knots between the keys, one chart per piece."""
 
 import os
+import warnings
 
 import equinox as eqx
 import jax
@@ -77,6 +78,47 @@ def test_pieces_reach_the_optimum_of_their_winding(step, clamped, turn):
         np.testing.assert_allclose(
             curve.angular_acceleration(times[[0, -1]]), 0.0, atol=1e-8 * amax
         )
+
+
+def test_a_fit_that_spins_around_warns_and_pieces_follow_it():
+    """The long-interval walk: up to 135 degrees one chart per interval stays within 2
+    rad of its charts and near the optimum; from 150 degrees the curve turns past pi on
+    the long interval (its chart angle ~4 rad), J far above the fit in pieces, and an
+    eager fit warns, naming that interval; inside `jit` and `vmap` it does not (the
+    values are not known there), and `chart_angles` says it there too."""
+    for step in (135, 150):
+        times, keys = walk(6, step, seed=3)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            plain = qs.fit_minimal_acceleration(times, keys)
+        angles = np.asarray(plain.chart_angles())
+        assert angles.shape == (5,)
+        # against the curve itself: the angle of c(t) from each interval's chart
+        for i in range(5):
+            t = np.linspace(times[i], times[i + 1], 2001)
+            seen = np.asarray(qj.distance(plain(t), plain.bases[i])).max()
+            # (`distance` folds angles past pi back: its largest is pi there)
+            assert abs(seen - min(angles[i], np.pi)) < 2e-3, (step, i, seen, angles[i])
+        curve = qs.fit_minimal_acceleration(times, keys, pieces=4)
+        j, j_plain = float(qs.energy(curve, order=32)), float(qs.energy(plain, order=32))
+        if step == 135:
+            assert angles.max() < 2.1 and not caught, caught
+            assert abs(j_plain - j) < 1e-4 * j
+            continue
+        assert angles.argmax() == 2 and angles[2] > 3.9, angles  # the long interval
+        assert j_plain > 1.3 * j, (j_plain, j)
+        assert [w.category for w in caught] == [RuntimeWarning], caught
+        message = str(caught[0].message)
+        assert "turns 4 rad" in message and "on interval 2 (t = " in message, message
+        assert "`pieces=4`" in message and caught[0].filename == __file__
+        assert np.asarray(curve.chart_angles()).max() < 2.0  # its pieces' charts
+    batch = lambda k: qs.fit_minimal_acceleration(times, k)  # noqa: E731
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        inside = eqx.filter_jit(batch)(keys)
+        both = jax.vmap(batch)(jnp.stack([keys, keys]))
+    np.testing.assert_allclose(inside.chart_angles(), angles, rtol=1e-12)
+    np.testing.assert_allclose(both.chart_angles(), np.stack([angles, angles]), rtol=1e-12)
 
 
 def test_one_piece_is_the_plain_fit():

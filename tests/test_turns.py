@@ -12,6 +12,8 @@ descent from the shorter way alone stops above it). (Gradients through turned fi
 eager fit's windows: `test_newton.py`.)
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -173,6 +175,22 @@ def test_search_turns_finds_a_winding_no_single_turn_improves():
     turns, curve = qs.search_turns(TIMES, KEYS, ways=(-2,))
     assert set(np.asarray(turns).tolist()) <= {0.0, -2.0}
     np.testing.assert_array_equal(curve.keys, unflip(jnp.asarray(KEYS)))
+
+
+def test_search_turns_warns_once_of_the_curve_it_returns():
+    """On the 150-degree long-interval walk the shorter way's fit spins around in one
+    chart (it warns alone: `test_pieces.py`), and the search's fits do not warn; the
+    winding it finds (the long interval once around S^3, measured J 124.50) spins
+    around too, chart angle ~5 rad, so it warns of that curve, once, at its caller."""
+    times, keys = walk(6, 150, seed=3)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        turns, curve = qs.search_turns(times, keys)
+    np.testing.assert_array_equal(turns, _turns(-2))
+    angles = np.asarray(curve.chart_angles())
+    assert angles.argmax() == LONG and angles[LONG] > 4.5, angles
+    assert len(caught) == 1 and caught[0].filename == __file__, caught
+    assert f"turns {angles[LONG]:.3g} rad" in str(caught[0].message)
 
 
 def test_search_turns_from_both_starts_reaches_the_least_j_of_every_winding():

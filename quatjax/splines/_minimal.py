@@ -80,8 +80,10 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import math
 import os
 import threading
+import warnings
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -1808,6 +1810,27 @@ class MinimalAcceleration(AbstractCurve):
     def _energy(self, order: int) -> Array:
         return _segment_energy(self, order)
 
+    def chart_angles(self) -> Float[Array, "... n-1"]:
+        """Per interval, the largest angle `max_u |r(u)|` (rad) by which the curve turns
+        away from the middle of its key step (`bases`, the interval's chart), sampled
+        at 33 evenly spaced points of each interval.
+
+        A check that one chart per interval can follow the curve: past `pi` the
+        curve spins around between its keys, and its one polynomial `r(u)` runs into
+        the part of the chart that `Exp` folds back (`|r| = 2 pi`), where the fit's
+        quadrature and its Hessians lose accuracy and the fit can stop far above the
+        optimum; `fit_minimal_acceleration(..., pieces=4)` follows such curves. An
+        eager fit warns where an interval passes `pi`. Measured on fits
+        of 8 random rotations at unit intervals but one interval `1/s` long, and on
+        walks of 12 keys at unit intervals: every fit whose largest angle stayed at
+        most 2.1 rad (walks of 60-175 degree steps: 0.52-1.53; `s = 3, 10`: 1.47,
+        2.1) had `J` within 1e-5 of the fit in 4 pieces; past `pi`, `s = 30`: 4.72 rad
+        with `J` 2.13x that of 4 pieces, `s = 300`: 109 rad and 20x; the 6-key walk at
+        150 degrees beside one interval 2-4x longer (README): 3.83 rad and 1.36x.
+        For a batch of curves, `batch + (n-1,)`.
+        """
+        return each_member(self, _chart_angles)
+
     def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
         """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
 
@@ -1818,6 +1841,43 @@ class MinimalAcceleration(AbstractCurve):
         """
         t = jnp.asarray(t, self.times.dtype)
         return each_member(self, lambda c: _euler_lagrange(c, t))
+
+
+# The chart angle past which an eager fit warns (`MinimalAcceleration.chart_angles`),
+# and how its warning starts.
+_SPIN_ANGLE = math.pi
+_SPINS = "The fitted curve turns"
+
+
+@eqx.filter_jit
+def _chart_angles(curve: MinimalAcceleration) -> Array:
+    u = jnp.linspace(0.0, 1.0, 33, dtype=curve.coefficients.dtype)
+    r = _poly(curve.coefficients[:, None], u[None, :])[0]  # (n-1, 33, 3)
+    return jnp.max(jnp.sqrt(jnp.sum(r * r, axis=-1)), axis=-1)
+
+
+def _warn_if_spinning(curve: MinimalAcceleration) -> None:
+    """An eager fit of one key set in one chart per interval: a warning where the curve
+    turns past `_SPIN_ANGLE` from an interval's chart (`chart_angles`). Not inside
+    transformations (the values are not known there) nor for batches."""
+    c = curve.coefficients
+    if isinstance(c, jax.core.Tracer) or c.ndim != 3 or c.shape[0] == 0:
+        return
+    angles = np.asarray(_chart_angles(curve))
+    i = int(np.argmax(angles))
+    if not angles[i] > _SPIN_ANGLE:  # (NaN: an unsolved fit's own report stands)
+        return
+    t0, t1 = np.asarray(curve.times[i : i + 2])
+    warnings.warn(
+        f"{_SPINS} {angles[i]:.3g} rad from the middle of its key step on "
+        f"interval {i} (t = {t0:.6g} to {t1:.6g}), past pi: it spins around between those "
+        "keys (a large key step beside a much shorter or longer interval), which one "
+        "chart per interval cannot follow, and its J may be far above the optimum. "
+        "`pieces=4` follows such curves; `curve.chart_angles()` gives every interval's "
+        "angle.",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 @eqx.filter_jit
@@ -1962,14 +2022,16 @@ def fit_minimal_acceleration(
       unknowns too (`_pieces`), and the curve is C2 and of least `J` through keys and
       knots alike: for key sets on which the curve spins once around between keys
       (a long interval beside short ones at large steps), where one chart per
-      interval stops far above the optimum (README: Status). The curve's `times` and
-      `keys` then hold the knots too (every `m`-th row a key). The fit's unknowns and
-      the knots' rotations are solved together by damped Newton steps on their
-      block-tridiagonal Hessian (`_pieces`: O(n) per step, 2-15 steps from the fit
-      through keys and knots), started by two fits (`solver`, `max_steps`, which also
-      limits the joint solve): with 4 pieces 5-10 times the time of the default on 6
-      keys, 16 at 100 and 32 at 1000; a first call takes ~35 s, and a gradient through
-      it 72 s to compile (no threads or windows, as the default has).
+      interval stops far above the optimum (README: Status); an eager fit in one chart
+      per interval warns where its curve spins around (`MinimalAcceleration.chart_angles`
+      past pi). The curve's `times` and `keys` then hold the knots too (every `m`-th
+      row a key). The fit's unknowns and the knots' rotations are solved together by
+      damped Newton steps on their block-tridiagonal Hessian (`_pieces`: O(n) per
+      step, 2-15 steps from the fit through keys and knots), started by two fits
+      (`solver`, `max_steps`, which also limits the joint solve): with 4 pieces 5-10
+      times the time of the default on 6 keys, 16 at 100 and 32 at 1000; a first call
+      takes ~35 s, and a gradient through it 72 s to compile (no threads or windows,
+      as the default has).
     - `turns`: optional `(n-1,)` integers in `{-2, -1, 0}`, one per key interval: the
       way round on interval `i`, as the step `d_i + 2 pi k_i d_i / |d_i|` of its chart
       from the shorter key step `d_i = Log(q_i^-1 q_i+1)` (`|d_i| <= pi`): 0 (the
@@ -2036,7 +2098,11 @@ def fit_minimal_acceleration(
         # (the result is the joint solve's, a `BlockNewton` of its own: `_pieces`)
         return _thrown(curve, unsolved, None, max_steps) if throw else curve
     args = (times, keys, mask, v0, v1, turns, solver, max_steps, throw)
-    return (_top_level_fit(jax.default_backend()) if alone else _fit)(*args)
+    if not alone:
+        return _fit(*args)
+    curve = _top_level_fit(jax.default_backend())(*args)
+    _warn_if_spinning(curve)
+    return curve
 
 
 def _turns_argument(turns, n: int, dtype):

@@ -39,6 +39,7 @@ of the 16 against 13 (three more found, two lost on other descents).
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -49,7 +50,14 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from ._curve import check_times_keys, energy
-from ._minimal import TURNS, MinimalAcceleration, _turns_valid, fit_minimal_acceleration
+from ._minimal import (
+    _SPINS,
+    TURNS,
+    MinimalAcceleration,
+    _turns_valid,
+    _warn_if_spinning,
+    fit_minimal_acceleration,
+)
 
 # windings per vmapped fit of `search_turns(method="exhaustive")`
 _EXHAUSTIVE_BATCH = 729
@@ -153,7 +161,11 @@ def search_turns(
 
     def fit(turns, throw=True, **limit):
         kwargs = {**fit_kwargs, **limit}
-        return fit_minimal_acceleration(times, keys, turns=turns, throw=throw, **kwargs)
+        # the search's own fits do not warn of a curve that spins around
+        # (`chart_angles`): the curve it returns does, once, below
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", _SPINS, RuntimeWarning)
+            return fit_minimal_acceleration(times, keys, turns=turns, throw=throw, **kwargs)
 
     # the fit's own shape checks (its `ValueError`s), and its run-time checks' verdicts
     verdicts = []
@@ -249,4 +261,6 @@ def search_turns(
             turns, best = other_turns, j
     if np.any(turns != 0):
         curve = fit(turns, throw=False)
+    if fit_kwargs.get("pieces", 1) == 1:
+        _warn_if_spinning(curve)
     return jnp.asarray(turns), curve
