@@ -1820,16 +1820,15 @@ class MinimalAcceleration(AbstractCurve):
         the part of the chart that `Exp` folds back (`|r| = 2 pi`), where the fit's
         quadrature and its Hessians lose accuracy and the fit can stop far above the
         optimum; `fit_minimal_acceleration(..., pieces=4)` follows such curves. An
-        eager fit warns where an interval passes `pi`. Measured on fits
-        of 8 random rotations at unit intervals but one interval `1/s` long, and on
-        walks of 12 keys at unit intervals: every fit whose largest angle stayed at
-        most 2.1 rad (walks of 60-175 degree steps: 0.52-1.53; `s = 3, 10`: 1.47,
-        2.1) had `J` within 1e-5 of the fit in 4 pieces; past `pi`, `s = 30`: 4.72 rad
-        with `J` 2.13x that of 4 pieces, `s = 300`: 109 rad and 20x; the 6-key walk at
-        150 degrees beside one interval 2-4x longer (README): 3.83 rad and 1.36x.
-        For a batch of curves, `batch + (n-1,)`.
+        eager fit warns where an interval passes `pi`. Measured (`J` against the fit
+        in 4 pieces): walks of 12 keys at unit intervals and 60-175 degree steps,
+        0.52-1.53 rad, the same `J`; 8 random rotations at unit intervals but one
+        interval `1/s` long, 1.47 and 2.1 rad at `s = 3, 10` (the same `J` to 1e-5),
+        4.72 rad at `s = 30` (`J` 2.1x) and 109 rad at `s = 300` (20x); the README's
+        long-interval walk, 2.0 rad at 135 degrees (3e-5 above) and 4.0-4.3 rad at
+        150-175 degrees (30-93% above). For a batch of curves, `batch + (n-1,)`.
         """
-        return each_member(self, _chart_angles)
+        return each_member(self, lambda c: _chart_angles(c.coefficients))
 
     def euler_lagrange_residual(self, t: ArrayLike) -> Float[Array, "... 3"]:
         """`omega''' + omega x omega''` (body frame) at `t`: zero on the exact optimum.
@@ -1847,13 +1846,22 @@ class MinimalAcceleration(AbstractCurve):
 # and how its warning starts.
 _SPIN_ANGLE = math.pi
 _SPINS = "The fitted curve turns"
+_CHART_SAMPLES = 33  # u = 0, 1/32, ..., 1
 
 
-@eqx.filter_jit
-def _chart_angles(curve: MinimalAcceleration) -> Array:
-    u = jnp.linspace(0.0, 1.0, 33, dtype=curve.coefficients.dtype)
-    r = _poly(curve.coefficients[:, None], u[None, :])[0]  # (n-1, 33, 3)
-    return jnp.max(jnp.sqrt(jnp.sum(r * r, axis=-1)), axis=-1)
+# A plain `jax.jit` of the coefficients alone, `r(u)` as one product with the powers of
+# the samples: 0.06 / 0.5 / 4 ms a call at 10 / 1000 / 10^4 keys, where the eager
+# fits of the README's table took 2.8 / 36.6 / 441 ms (60-degree walks; whole eager fits
+# of random rotations with and without the check, alternating, at 17 samples: 1.002x at
+# 10 keys, 1.003x at 1000, within the noise). Horner's rule (`_poly`) took 0.04 / 3.7 / 15 ms, and
+# `equinox.filter_jit` of the whole curve (its leaves and statics sorted each call)
+# 0.32 ms at 10 keys.
+@jax.jit
+def _chart_angles(coefficients: Array) -> Array:
+    u = jnp.linspace(0.0, 1.0, _CHART_SAMPLES, dtype=coefficients.dtype)
+    powers = u[:, None] ** jnp.arange(coefficients.shape[-2], dtype=u.dtype)
+    r = jnp.einsum("sk,nkd->nsd", powers, coefficients)  # (n-1, samples, 3)
+    return jnp.sqrt(jnp.max(jnp.sum(r * r, axis=-1), axis=-1))
 
 
 def _warn_if_spinning(curve: MinimalAcceleration) -> None:
@@ -1863,11 +1871,11 @@ def _warn_if_spinning(curve: MinimalAcceleration) -> None:
     c = curve.coefficients
     if isinstance(c, jax.core.Tracer) or c.ndim != 3 or c.shape[0] == 0:
         return
-    angles = np.asarray(_chart_angles(curve))
+    angles = np.asarray(_chart_angles(c))
     i = int(np.argmax(angles))
     if not angles[i] > _SPIN_ANGLE:  # (NaN: an unsolved fit's own report stands)
         return
-    t0, t1 = np.asarray(curve.times[i : i + 2])
+    t0, t1 = np.asarray(curve.times)[i : i + 2]
     warnings.warn(
         f"{_SPINS} {angles[i]:.3g} rad from the middle of its key step on "
         f"interval {i} (t = {t0:.6g} to {t1:.6g}), past pi: it spins around between those "
