@@ -1850,12 +1850,12 @@ _CHART_SAMPLES = 33  # u = 0, 1/32, ..., 1
 
 
 # A plain `jax.jit` of the coefficients alone, `r(u)` as one product with the powers of
-# the samples: 0.06 / 0.5 / 4 ms a call at 10 / 1000 / 10^4 keys, where the eager
-# fits of the README's table took 2.8 / 36.6 / 441 ms (60-degree walks; whole eager fits
-# of random rotations with and without the check, alternating, at 17 samples: 1.002x at
-# 10 keys, 1.003x at 1000, within the noise). Horner's rule (`_poly`) took 0.04 / 3.7 / 15 ms, and
-# `equinox.filter_jit` of the whole curve (its leaves and statics sorted each call)
-# 0.32 ms at 10 keys.
+# the samples: 0.06 / 0.5 / 4 ms a call at 10 / 1000 / 10^4 keys, where the eager fits
+# of the README's table took 2.8 / 36.6 / 441 ms (60-degree walks; whole eager fits of
+# random rotations with and without the check, alternating, at 17 samples: 1.002x at
+# 10 keys, 1.003x at 1000, within the noise). Horner's rule (`_poly`) took 0.04 / 3.7 /
+# 15 ms, and `equinox.filter_jit` of the whole curve (its leaves and statics sorted
+# each call) 0.32 ms at 10 keys.
 @jax.jit
 def _chart_angles(coefficients: Array) -> Array:
     u = jnp.linspace(0.0, 1.0, _CHART_SAMPLES, dtype=coefficients.dtype)
